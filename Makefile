@@ -1,0 +1,47 @@
+# beta-rl: set-up, training, tests. `make run` and `make test` work on a fresh clone.
+PYTHON ?= python3
+VENV   ?= .venv
+TORCH  ?= torch==2.13.0
+BIN    := $(VENV)/bin
+# Extra arguments for `make run`, e.g. `make run ARGS="dist=gaussian env=mountaincar"`.
+ARGS   ?=
+
+.PHONY: install install-dev run test test-all lint format clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+# Stamps: reinstall only when pyproject.toml changes. torch goes first so that pip keeps the
+# pinned wheel (TORCH=... overrides it, e.g. a CUDA build) instead of resolving its own.
+$(VENV)/.installed: $(BIN)/python pyproject.toml
+	$(BIN)/python -m pip install --quiet "$(TORCH)"
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(VENV)/.installed-dev: $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $@
+
+install: $(VENV)/.installed
+install-dev: $(VENV)/.installed-dev
+
+run: install
+	$(BIN)/beta-rl $(ARGS)
+
+test: install-dev
+	$(BIN)/python -m pytest -q
+
+test-all: install-dev
+	$(BIN)/python -m pytest -q -m "slow or not slow"
+
+lint: install-dev
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: install-dev
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache build *.egg-info

@@ -1,0 +1,267 @@
+"""Policy distributions for bounded continuous actions.
+
+* :class:`ScaledBeta` is the Beta policy of the thesis (§3.3, Eq. 3.2): an independent Beta per
+  action dimension, rescaled from ``[0, 1]`` to the action interval ``[low, high]``.
+* :class:`BoundedNormal` is the Gaussian policy of §3.1 (Eq. 3.1) for a bounded action space, in
+  either of the two ways of clipping that §3.2 analyses (``clip="env"`` or ``clip="action"``).
+
+Both have event dimension 1: ``log_prob`` and ``entropy`` sum over the action dimensions (§4: the
+action dimensions are assumed independent). TorchRL has no scaled Beta, and its Gaussians do not
+implement §3.2's approach 2, so both are written here.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import distributions as D
+from torch.distributions import constraints
+
+__all__ = ["BoundedNormal", "ScaledBeta", "CLIP_MODES"]
+
+#: The two clipping approaches of §3.2 (see :class:`BoundedNormal`).
+CLIP_MODES = ("env", "action")
+_EMPTY = torch.Size()
+
+
+def _as_bounds(
+    low: torch.Tensor | float, high: torch.Tensor | float, like: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cast ``low``/``high`` to ``like``'s dtype and device and check they fit its event shape."""
+    low = torch.as_tensor(low, dtype=like.dtype, device=like.device)
+    high = torch.as_tensor(high, dtype=like.dtype, device=like.device)
+    event = like.shape[-1:]
+    for name, bound in (("low", low), ("high", high)):
+        if bound.ndim > 1 or (bound.ndim == 1 and bound.shape != event):
+            raise ValueError(
+                f"{name} has shape {tuple(bound.shape)}; allowed: a scalar or one value per "
+                f"action dimension, shape {tuple(event)}"
+            )
+    if not bool((high > low).all()):
+        raise ValueError(
+            f"low={low.tolist()} and high={high.tolist()}: every low must be strictly less than high"
+        )
+    return low, high
+
+
+class ScaledBeta(D.Distribution):
+    """Independent Beta distributions rescaled to ``[low, high]`` (thesis §3.3).
+
+    π(a|s) = ∏ᵢ f((aᵢ − lowᵢ)/(highᵢ − lowᵢ); αᵢ, βᵢ) / (highᵢ − lowᵢ), with f the Beta density of
+    Eq. 3.2. The arguments are exactly the network outputs plus the bounds, as in TorchRL's
+    ``TruncatedNormal``, so a ``ProbabilisticActor`` can build it from stored parameters.
+
+    Args:
+        concentration1: α, shape ``[..., d]``, positive.
+        concentration0: β, same shape as α, positive.
+        low: lower action bound: a scalar or shape ``[d]``.
+        high: upper action bound: a scalar or shape ``[d]``; strictly above ``low``.
+        validate_args: as for ``torch.distributions``.
+
+    Raises:
+        ValueError: if α and β differ in shape, or the bounds do not fit or ``low >= high``.
+    """
+
+    arg_constraints = {
+        "concentration1": constraints.positive,
+        "concentration0": constraints.positive,
+    }
+    has_rsample = True
+
+    def __init__(
+        self,
+        concentration1: torch.Tensor,
+        concentration0: torch.Tensor,
+        low: torch.Tensor | float = 0.0,
+        high: torch.Tensor | float = 1.0,
+        validate_args: bool | None = None,
+    ) -> None:
+        if concentration1.shape != concentration0.shape:
+            raise ValueError(
+                f"concentration1 has shape {tuple(concentration1.shape)} and concentration0 "
+                f"{tuple(concentration0.shape)}: they must have the same shape [..., action_dim]"
+            )
+        if concentration1.ndim == 0:
+            raise ValueError("concentration1 is a scalar: allowed shapes are [..., action_dim]")
+        self.low, self.high = _as_bounds(low, high, concentration1)
+        self.scale = self.high - self.low
+        self.concentration1 = concentration1
+        self.concentration0 = concentration0
+        self.base = D.Beta(concentration1, concentration0, validate_args=False)
+        super().__init__(
+            batch_shape=concentration1.shape[:-1],
+            event_shape=concentration1.shape[-1:],
+            validate_args=validate_args,
+        )
+
+    # -- unit-interval helpers -------------------------------------------------------------------
+    def _to_unit(self, value: torch.Tensor) -> torch.Tensor:
+        """Map actions to [0, 1], clamped by a dtype-aware epsilon so that log f stays finite."""
+        eps = torch.finfo(value.dtype).eps
+        return ((value - self.low) / self.scale).clamp(eps, 1.0 - eps)
+
+    def _from_unit(self, x: torch.Tensor) -> torch.Tensor:
+        return (self.low + self.scale * x).clamp(self.low, self.high)
+
+    # -- torch.distributions API -----------------------------------------------------------------
+    @property
+    def support(self) -> constraints.Constraint:
+        return constraints.independent(constraints.interval(self.low, self.high), 1)
+
+    @property
+    def mean(self) -> torch.Tensor:
+        return self.low + self.scale * self.base.mean
+
+    @property
+    def mode(self) -> torch.Tensor:
+        """The density's maximum. For α, β > 1 it is (α − 1)/(α + β − 2) in unit space; with α ≤ 1 < β
+        it is ``low``, with β ≤ 1 < α ``high``; where both are ≤ 1 there is no single mode and the
+        mean is returned."""
+        a, b = self.concentration1, self.concentration0
+        interior = (a - 1) / (a + b - 2).clamp_min(torch.finfo(a.dtype).tiny)
+        unit = torch.where(
+            (a > 1) & (b > 1),
+            interior,
+            torch.where(
+                b > 1, torch.zeros_like(a), torch.where(a > 1, torch.ones_like(a), a / (a + b))
+            ),
+        )
+        return self.low + self.scale * unit
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        """The mean: always inside the bounds, and defined for every α, β (DESIGN.md pitfalls)."""
+        return self.mean
+
+    @property
+    def variance(self) -> torch.Tensor:
+        return self.scale**2 * self.base.variance
+
+    def sample(self, sample_shape: torch.Size = _EMPTY) -> torch.Tensor:
+        with torch.no_grad():
+            return self._from_unit(self.base.sample(sample_shape))
+
+    def rsample(self, sample_shape: torch.Size = _EMPTY) -> torch.Tensor:
+        return self._from_unit(self.base.rsample(sample_shape))
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        """log π(a) summed over action dimensions, with the −log(high − low) Jacobian.
+
+        Actions at (or, by rounding, just beyond) the bounds are clamped into the open unit interval,
+        so the result is finite for every action in ``[low, high]``.
+        """
+        if self._validate_args:
+            self._validate_sample(value)
+        log_f = self.base.log_prob(self._to_unit(value))
+        return (log_f - torch.log(self.scale)).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        """Differential entropy: the Beta's entropy plus log(high − low), summed over dimensions."""
+        return (self.base.entropy() + torch.log(self.scale)).sum(-1)
+
+    def cdf(self, value: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError("ScaledBeta.cdf is not implemented (torch's Beta has no cdf)")
+
+
+class BoundedNormal(D.Distribution):
+    """Independent Gaussians (Eq. 3.1) for a bounded action space, clipped as in §3.2.
+
+    * ``clip="env"``: approach 1. ``sample`` returns the unclipped Gaussian sample ``a``; the
+      environment clips it (beta-rl's envs always clip actions to the action spec) and
+      ``log_prob(a)`` is the Gaussian log-density of the *unclipped* action.
+    * ``clip="action"``: approach 2. ``sample`` returns ``a' = clip(a, low, high)``; that clipped
+      action is sent to the environment, stored, and its Gaussian log-density ``log_prob(a')`` is
+      used in the policy gradient: the more biased estimator g''_q of §3.2.
+
+    ``entropy`` and the KL divergence are those of the underlying Gaussian in both modes.
+
+    Args:
+        loc: μ, shape ``[..., d]``.
+        scale: σ (the standard deviation), same shape, positive.
+        low: lower action bound (scalar or ``[d]``).
+        high: upper action bound (scalar or ``[d]``).
+        clip: ``"env"`` or ``"action"``.
+        validate_args: as for ``torch.distributions``.
+    """
+
+    arg_constraints = {"loc": constraints.real, "scale": constraints.positive}
+    support = constraints.independent(constraints.real, 1)
+    has_rsample = True
+
+    def __init__(
+        self,
+        loc: torch.Tensor,
+        scale: torch.Tensor,
+        low: torch.Tensor | float = -1.0,
+        high: torch.Tensor | float = 1.0,
+        clip: str = "env",
+        validate_args: bool | None = None,
+    ) -> None:
+        if clip not in CLIP_MODES:
+            raise ValueError(f"clip={clip!r}; allowed: {', '.join(CLIP_MODES)}")
+        if loc.shape != scale.shape:
+            raise ValueError(
+                f"loc has shape {tuple(loc.shape)} and scale {tuple(scale.shape)}: they must match"
+            )
+        if loc.ndim == 0:
+            raise ValueError("loc is a scalar: allowed shapes are [..., action_dim]")
+        self.low, self.high = _as_bounds(low, high, loc)
+        self.clip = clip
+        self.loc = loc
+        self.scale = scale
+        self.base = D.Normal(loc, scale, validate_args=False)
+        super().__init__(
+            batch_shape=loc.shape[:-1], event_shape=loc.shape[-1:], validate_args=validate_args
+        )
+
+    def _clip(self, a: torch.Tensor) -> torch.Tensor:
+        return a.clamp(self.low, self.high) if self.clip == "action" else a
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """The Gaussian's μ (not the mean of the clipped action)."""
+        return self.loc
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return self.loc
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        """μ clipped to the bounds: the action the environment executes for the mean."""
+        return self.loc.clamp(self.low, self.high)
+
+    @property
+    def variance(self) -> torch.Tensor:
+        return self.scale**2
+
+    def sample(self, sample_shape: torch.Size = _EMPTY) -> torch.Tensor:
+        with torch.no_grad():
+            return self._clip(self.base.sample(sample_shape))
+
+    def rsample(self, sample_shape: torch.Size = _EMPTY) -> torch.Tensor:
+        return self._clip(self.base.rsample(sample_shape))
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        """The Gaussian log-density of ``value``, summed over action dimensions (both modes: in
+        mode ``"action"`` the stored value is already the clipped action)."""
+        return self.base.log_prob(value).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return self.base.entropy().sum(-1)
+
+
+@D.register_kl(ScaledBeta, ScaledBeta)
+def _kl_scaled_beta(p: ScaledBeta, q: ScaledBeta) -> torch.Tensor:
+    """KL(p‖q) for two ScaledBetas on the same bounds: the unit-interval Betas' KL (the affine map
+    cancels), summed over action dimensions."""
+    if p.low.shape != q.low.shape or not (
+        torch.equal(p.low, q.low) and torch.equal(p.high, q.high)
+    ):
+        raise ValueError("KL between ScaledBeta distributions needs the same low and high bounds")
+    return D.kl_divergence(p.base, q.base).sum(-1)
+
+
+@D.register_kl(BoundedNormal, BoundedNormal)
+def _kl_bounded_normal(p: BoundedNormal, q: BoundedNormal) -> torch.Tensor:
+    """KL(p‖q) of the underlying Gaussians, summed over action dimensions."""
+    return D.kl_divergence(p.base, q.base).sum(-1)

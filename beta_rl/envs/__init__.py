@@ -1,0 +1,127 @@
+"""Environment factories.
+
+Every task is a batch of ``num_envs`` copies in one process: a gymnasium ``SyncVectorEnv``
+(autoreset in the same step) wrapped by TorchRL's ``GymWrapper``. Batching amortizes the per-call
+overhead of the policy over many environments; the final observation of an episode stays in
+``("next", "observation")`` so that a time-limit truncation can be bootstrapped.
+
+Transforms, in order: :class:`ClipAction` (the environment receives the action clipped to the
+action spec: how §3.2's approach 1 is realised for every task, including MuJoCo), TorchRL's
+``RewardSum`` (``episode_reward``) and ``StepCounter`` (``step_count``).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import gymnasium as gym
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, TensorSpec
+from torchrl.envs import EnvBase, GymWrapper, RewardSum, StepCounter, Transform, TransformedEnv
+
+from beta_rl.errors import ConfigError
+
+__all__ = ["ClipAction", "make_env", "max_episode_steps", "observation_samples"]
+
+
+class ClipAction(Transform):
+    """Clip the action sent to the environment to per-dimension bounds, keeping the policy's action.
+
+    An inverse transform: the base environment sees ``clip(action, low, high)`` while the
+    TensorDict returned to the caller (and so the replay data and log π) keeps the unclipped
+    action. TorchRL's ``ClipTransform`` only takes scalar bounds, hence this class.
+
+    Args:
+        low: lower bounds, shape ``[d]``.
+        high: upper bounds, shape ``[d]``.
+    """
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor, action_key: str = "action"):
+        super().__init__(
+            in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key]
+        )
+        self.register_buffer("low", torch.as_tensor(low).clone())
+        self.register_buffer("high", torch.as_tensor(high).clone())
+
+    def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
+        if torch.isnan(action).any():
+            raise ValueError("the policy produced a NaN action; allowed: finite actions")
+        return torch.maximum(torch.minimum(action, self.high), self.low)
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return tensordict_reset
+
+
+def max_episode_steps(cfg: DictConfig) -> int:
+    """The task's time limit (gymnasium's ``TimeLimit``), or ``env.kwargs.max_episode_steps``."""
+    limit = (cfg.get("kwargs") or {}).get("max_episode_steps") or gym.spec(cfg.id).max_episode_steps
+    if not limit:
+        raise ConfigError(f"env.id={cfg.id} has no time limit; set env.kwargs.max_episode_steps")
+    return int(limit)
+
+
+def _gym_factory(env_id: str, kwargs: dict) -> gym.Env:
+    return gym.make(env_id, **kwargs)
+
+
+def make_env(
+    cfg: DictConfig, num_envs: int = 1, seed: int | None = None, device: str | torch.device = "cpu"
+) -> TransformedEnv:
+    """Build a batch of ``num_envs`` copies of the task described by an ``env/*.yaml`` config.
+
+    Args:
+        cfg: the ``env`` config group (``id``, optional ``kwargs``).
+        num_envs: the batch size.
+        seed: seeds the copies ``seed, seed + 1, ...``; ``None`` leaves them unseeded.
+        device: where the TensorDicts are put (the simulation runs on CPU).
+
+    Returns:
+        A ``TransformedEnv`` with ``batch_size=[num_envs]``.
+    """
+    kwargs = dict(cfg.get("kwargs") or {})
+    try:
+        gym.spec(cfg.id)
+    except gym.error.Error as err:
+        raise ConfigError(
+            f"env.id={cfg.id}: not a registered gymnasium environment ({err})"
+        ) from None
+    vec = gym.vector.SyncVectorEnv(
+        [partial(_gym_factory, cfg.id, kwargs) for _ in range(num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    base = GymWrapper(vec, device=device)
+    spec = base.action_spec
+    transforms: list[Transform] = []
+    if isinstance(spec, Bounded):
+        low, high = (b.reshape(-1, spec.shape[-1])[0] for b in (spec.space.low, spec.space.high))
+        transforms.append(ClipAction(low, high))
+    transforms += [RewardSum(), StepCounter()]
+    # GymWrapper already returns a TransformedEnv for a vector env: extend it rather than nest.
+    env = base if isinstance(base, TransformedEnv) else TransformedEnv(base)
+    for t in transforms:
+        env.append_transform(t)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def observation_samples(env: EnvBase, n: int, seed: int) -> torch.Tensor:
+    """Observations to standardize features with (§4.1): uniform samples of a bounded observation
+    space, otherwise the observations of a random-action rollout of about ``n`` steps."""
+    spec: TensorSpec = env.observation_spec["observation"]
+    if (
+        isinstance(spec, Bounded)
+        and torch.isfinite(spec.space.low).all()
+        and torch.isfinite(spec.space.high).all()
+    ):
+        gen = torch.Generator().manual_seed(seed)
+        low = spec.space.low.reshape(-1, spec.shape[-1])[0].cpu()
+        high = spec.space.high.reshape(-1, spec.shape[-1])[0].cpu()
+        return low + (high - low) * torch.rand(n, low.shape[0], generator=gen)
+    steps = max(1, n // env.batch_size.numel())
+    rollout = env.rollout(steps, break_when_any_done=False)
+    return rollout["observation"].reshape(-1, spec.shape[-1]).cpu()

@@ -1,0 +1,80 @@
+"""Networks: random RBF features (thesis §4.1), MLPs, and linear read-outs."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["RBFFeatures", "linear_readout"]
+
+
+class RBFFeatures(nn.Module):
+    """Random radial-basis-function features of a standardized state (thesis §4.1, ref. [36]).
+
+    Random Fourier features (Rahimi & Recht 2007) approximating the RBF kernel
+    k(x, y) = exp(−γ‖x − y‖²): for each bandwidth γ, ``components`` features
+    φ(x) = √(2/n)·cos(W z + b), with z the standardized state, W ~ N(0, 2γ I) and b ~ U[0, 2π).
+    The thesis' 400 features are 4 bandwidths × 100 components; its author used γ = 5, 2, 1, 0.5
+    (the same construction as scikit-learn's ``RBFSampler``). Everything is fixed after
+    construction (buffers, no parameters) and drawn from ``seed``.
+
+    Args:
+        obs_mean: mean of the observations used for standardization, shape ``[obs_dim]``.
+        obs_std: their standard deviation, same shape (floored at 1e-6).
+        bandwidths: the γ values.
+        components: features per bandwidth.
+        seed: seed of the random projection.
+    """
+
+    def __init__(
+        self,
+        obs_mean: torch.Tensor,
+        obs_std: torch.Tensor,
+        bandwidths: Sequence[float] = (5.0, 2.0, 1.0, 0.5),
+        components: int = 100,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if components < 1 or not bandwidths or min(bandwidths) <= 0:
+            raise ValueError(
+                f"components={components}, bandwidths={list(bandwidths)}: need components >= 1 "
+                "and at least one positive bandwidth"
+            )
+        obs_dim = obs_mean.shape[-1]
+        gen = torch.Generator().manual_seed(seed)
+        weights = [
+            torch.randn(obs_dim, components, generator=gen) * (2.0 * g) ** 0.5 for g in bandwidths
+        ]
+        self.register_buffer("obs_mean", obs_mean.detach().float().clone())
+        self.register_buffer("obs_std", obs_std.detach().float().clamp_min(1e-6).clone())
+        self.register_buffer("weight", torch.cat(weights, dim=1))
+        self.register_buffer(
+            "offset", torch.rand(components * len(bandwidths), generator=gen) * 2 * torch.pi
+        )
+        self.register_buffer("norm", torch.tensor((2.0 / components) ** 0.5))
+
+    @property
+    def out_features(self) -> int:
+        return self.weight.shape[1]
+
+    @classmethod
+    def from_samples(cls, observations: torch.Tensor, **kwargs) -> RBFFeatures:
+        """Standardize with the mean and std of sample observations, shape ``[N, obs_dim]``."""
+        observations = observations.reshape(-1, observations.shape[-1]).float()
+        return cls(observations.mean(0), observations.std(0), **kwargs)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        z = (obs - self.obs_mean) / self.obs_std
+        return self.norm * torch.cos(z @ self.weight + self.offset)
+
+
+def linear_readout(in_features: int, out_features: int) -> nn.Linear:
+    """A linear layer initialized to zero: the initial policy is the head's output at 0 for every
+    state (α = β = softplus(0) + 1 ≈ 1.69 for the Beta, μ at the centre for the Gaussian) and the
+    initial value estimate is 0."""
+    layer = nn.Linear(in_features, out_features)
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer

@@ -1,0 +1,136 @@
+"""Run one training job from a composed config: validate, seed, dispatch to a trainer, summarize."""
+
+from __future__ import annotations
+
+import random
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from beta_rl.errors import ConfigError
+from beta_rl.loggers import LOGGERS, RunLogger
+from beta_rl.policies import DISTS
+
+__all__ = ["resolve_device", "train", "validate"]
+
+ALGOS = ("ac",)
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
+
+
+def _trainer(name: str) -> Callable[..., dict[str, float]]:
+    if name == "ac":
+        from beta_rl.trainers.actor_critic import train as trainer
+
+        return trainer
+    raise ConfigError(f"algo.name={name}; allowed: {', '.join(ALGOS)}")
+
+
+def _get(cfg: DictConfig, key: str) -> Any:
+    node: Any = cfg
+    for part in key.split("."):
+        if not isinstance(node, DictConfig) or part not in node:
+            raise ConfigError(f"{key} is missing from the config")
+        node = node[part]
+    return node
+
+
+def _integer(cfg: DictConfig, key: str, minimum: int) -> int:
+    value = _get(cfg, key)
+    ok = isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(value, float) and value.is_integer():
+        ok, value = True, int(value)
+    if not ok or value < minimum:
+        raise ConfigError(f"{key}={value}: must be an integer >= {minimum}")
+    return value
+
+
+def _number(cfg: DictConfig, key: str, low: float, high: float = float("inf"), *, open_low=True):
+    value = _get(cfg, key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+        raise ConfigError(f"{key}={value}: must be a number")
+    if (value <= low if open_low else value < low) or value > high:
+        bound = f"> {low}" if open_low else f">= {low}"
+        raise ConfigError(
+            f"{key}={value}: must be {bound}" + (f" and <= {high}" if high < float("inf") else "")
+        )
+    return float(value)
+
+
+def validate(cfg: DictConfig) -> None:
+    """Check every user-settable value a run depends on; raise a one-line ``ConfigError``."""
+    _integer(cfg, "seed", 0)
+    _integer(cfg, "total_frames", 1)
+    _integer(cfg, "log_interval_frames", 1)
+    _integer(cfg, "eval.interval_frames", 1)
+    _integer(cfg, "eval.episodes", 1)
+    device = _get(cfg, "device")
+    if not isinstance(device, str) or not _DEVICE.match(device):
+        raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
+    if _get(cfg, "dist.name") not in DISTS:
+        raise ConfigError(f"dist.name={cfg.dist.name}; allowed: {', '.join(DISTS)}")
+    if _get(cfg, "logger.backend") not in LOGGERS:
+        raise ConfigError(f"logger.backend={cfg.logger.backend}; allowed: {', '.join(LOGGERS)}")
+    algo = _get(cfg, "algo.name")
+    if algo not in ALGOS:
+        raise ConfigError(f"algo.name={algo}; allowed: {', '.join(ALGOS)}")
+    if algo == "ac":
+        _integer(cfg, "algo.num_envs", 1)
+        _number(cfg, "algo.gamma", 0.0, 1.0)
+        _number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
+        _number(cfg, "algo.lr_actor", 0.0)
+        _number(cfg, "algo.lr_critic", 0.0)
+        _integer(cfg, "algo.rbf.components", 1)
+        _integer(cfg, "algo.rbf.samples", 2)
+        bandwidths = _get(cfg, "algo.rbf.bandwidths")
+        if not bandwidths or any(
+            isinstance(b, bool) or not isinstance(b, (int, float)) or b <= 0 for b in bandwidths
+        ):
+            raise ConfigError(f"algo.rbf.bandwidths={list(bandwidths)}: must be positive numbers")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` → CUDA when available, else CPU; an explicit device must exist."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device={name}: CUDA is not available here; allowed: auto, cpu")
+    if name == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError("device=mps: MPS is not available here; allowed: auto, cpu")
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
+    """Train one configuration and write its metrics, learning curve and summary to ``run_dir``.
+
+    Returns:
+        ``final_return`` (the last deterministic evaluation), ``frames``, ``wall_time`` (s) and
+        ``run_dir``.
+    """
+    validate(cfg)
+    run_dir = Path(run_dir)
+    device = resolve_device(cfg.device)
+    trainer = _trainer(cfg.algo.name)
+    seed_everything(int(cfg.seed))
+    name = f"{cfg.algo.name}-{cfg.dist.name}-{cfg.env.name}-s{cfg.seed}"
+    logger = RunLogger(cfg.logger, run_dir, name, cfg)
+    start = time.perf_counter()
+    try:
+        result = trainer(cfg, device, logger)
+    finally:
+        logger.close()
+    from beta_rl.report import plot_learning_curve
+
+    plot_learning_curve(run_dir, title=name)
+    return {**result, "wall_time": time.perf_counter() - start, "run_dir": str(run_dir)}

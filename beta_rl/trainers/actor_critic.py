@@ -1,0 +1,137 @@
+"""The training loop of the simple actor-critic (thesis §4.1): collector → loss → update → log.
+
+How updates are batched: the task runs as ``algo.num_envs`` copies in one process. Every
+collector step gathers one transition from each copy, and each such batch of ``num_envs``
+transitions gives one update: the mean of the per-transition 1-step TD actor-critic gradients
+(one Adam step for the actor and one for the critic, each with its own learning rate). With
+``num_envs=1`` this is the fully online actor-critic of §4.1; more copies average the same
+estimator over more states, which lowers its variance and amortizes the per-call overhead.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+
+import torch
+from omegaconf import DictConfig
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.modules import ValueOperator
+
+from beta_rl.envs import make_env, max_episode_steps, observation_samples
+from beta_rl.models import RBFFeatures, linear_readout
+from beta_rl.objectives import ActorCriticLoss
+from beta_rl.policies import make_actor
+from beta_rl.trainers.common import Progress, episode_metrics, evaluate, policy_metrics
+
+__all__ = ["train"]
+
+
+def build(cfg: DictConfig, action_spec, obs_samples: torch.Tensor):
+    """The RBF-linear actor and critic of §4.1 (features → one linear layer each)."""
+    algo = cfg.algo
+    features = RBFFeatures.from_samples(
+        obs_samples,
+        bandwidths=list(algo.rbf.bandwidths),
+        components=int(algo.rbf.components),
+        seed=int(cfg.seed),
+    )
+    action_dim = action_spec.shape[-1]
+    actor = make_actor(
+        nn.Sequential(features, linear_readout(features.out_features, 2 * action_dim)),
+        action_spec,
+        cfg.dist.name,
+        clip=cfg.dist.get("clip", "env"),
+        sigma=cfg.dist.get("sigma", "softplus"),
+    )
+    critic = ValueOperator(
+        nn.Sequential(copy.deepcopy(features), linear_readout(features.out_features, 1)),
+        in_keys=["observation"],
+    )
+    return actor, critic
+
+
+def train(cfg: DictConfig, device: torch.device, logger) -> dict[str, float]:
+    """Train the §4.1 actor-critic; returns the final evaluation return and the frame count."""
+    algo = cfg.algo
+    num_envs = int(algo.num_envs)
+    env = make_env(cfg.env, num_envs=num_envs, seed=int(cfg.seed))
+    eval_env = make_env(cfg.env, num_envs=int(cfg.eval.episodes), seed=int(cfg.seed) + 10_000)
+    obs = observation_samples(env, int(algo.rbf.samples), int(cfg.seed))
+    actor, critic = build(cfg, env.action_spec_unbatched, obs)
+    actor, critic = actor.to(device), critic.to(device)
+    loss_module = ActorCriticLoss(
+        actor, critic, gamma=float(algo.gamma), entropy_coeff=float(algo.entropy_coeff)
+    )
+    optim = torch.optim.Adam(
+        [
+            {"params": actor.parameters(), "lr": float(algo.lr_actor)},
+            {"params": critic.parameters(), "lr": float(algo.lr_critic)},
+        ]
+    )
+    iterations = math.ceil(int(cfg.total_frames) / num_envs)
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=num_envs,
+        total_frames=iterations * num_envs,
+        env_device="cpu",
+        policy_device=device,
+        storing_device=device,
+        auto_register_policy_transforms=False,
+    )
+    horizon = max_episode_steps(cfg.env)
+    progress = Progress(iterations * num_envs)
+    log_every = max(1, int(cfg.log_interval_frames) // num_envs)
+    eval_every = max(1, int(cfg.eval.interval_frames) // num_envs)
+    frames, last_eval = 0, float("nan")
+    finished: list = []
+    t0, frames0 = time.perf_counter(), 0
+    for it, batch in enumerate(collector, start=1):
+        frames += batch.numel()
+        loss_td = loss_module(batch)
+        loss = loss_td["loss_objective"] + loss_td["loss_entropy"] + loss_td["loss_critic"]
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        finished.append(episode_metrics(batch))
+        if it % log_every == 0 or it == iterations:
+            now = time.perf_counter()
+            metrics = {
+                "train/frames": frames,
+                "time/steps_per_second": (frames - frames0) / max(now - t0, 1e-9),
+                "loss/objective": loss_td["loss_objective"].item(),
+                "loss/critic": loss_td["loss_critic"].item(),
+                "loss/entropy": loss_td["loss_entropy"].item(),
+                "policy/entropy": loss_td["entropy"].item(),
+                "policy/advantage_abs": loss_td["advantage_abs"].item(),
+                **policy_metrics(batch, cfg.dist.name),
+            }
+            metrics.update(_merge(finished))
+            finished.clear()
+            t0, frames0 = now, frames
+            logger.log(metrics, frames)
+            progress.set_return(metrics.get("train/episode_return"))
+        if it % eval_every == 0 or it == iterations:
+            last_eval = evaluate(eval_env, actor, horizon)
+            logger.log({"eval/return": last_eval}, frames)
+            progress.set_eval(last_eval)
+        progress.update(batch.numel())
+    progress.close()
+    collector.shutdown()
+    eval_env.close()
+    return {"final_return": last_eval, "frames": frames}
+
+
+def _merge(chunks: list[dict[str, torch.Tensor]]) -> dict[str, float]:
+    returns = torch.cat([c["returns"] for c in chunks]) if chunks else torch.empty(0)
+    if returns.numel() == 0:
+        return {}
+    lengths = torch.cat([c["lengths"] for c in chunks]).float()
+    return {
+        "train/episode_return": returns.mean().item(),
+        "train/episode_length": lengths.mean().item(),
+        "train/episodes": float(returns.numel()),
+    }

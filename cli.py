@@ -1,0 +1,83 @@
+"""The ``beta-rl`` command: a Hydra app that composes the config and calls :func:`beta_rl.train.train`.
+
+Usage::
+
+    beta-rl                                   # Beta actor-critic on Pendulum (the default job)
+    beta-rl algo=ac dist=gaussian dist.clip=action env=mountaincar total_frames=100000
+    beta-rl -m dist=beta,gaussian seed=0,1,2  # a multirun sweep
+    beta-rl --cfg job                         # print the composed config
+
+User errors (a bad value, an unknown option) print one line and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import sys
+from importlib import resources
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from beta_rl.errors import ConfigError
+
+CONFIG_PACKAGE = "beta_rl.conf"
+_GROUP_OVERRIDE = re.compile(r"^[+~]?([a-z_]+)=([A-Za-z0-9_.,\-]*)$")
+
+
+def _fail(message: str) -> None:
+    print(f"beta-rl: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def group_options(group: str) -> list[str]:
+    """The options of a config group, from the packaged ``conf/`` folder."""
+    folder = resources.files(CONFIG_PACKAGE) / group
+    return sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def check_group_overrides(args: list[str]) -> None:
+    """Reject ``GROUP=OPTION`` (or a sweep ``GROUP=A,B``) naming an option that does not exist,
+    with one line listing the options (Hydra's own message spans many lines)."""
+    root = resources.files(CONFIG_PACKAGE)
+    groups = {p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("_")}
+    for arg in args:
+        match = _GROUP_OVERRIDE.match(arg)
+        if not match or match.group(1) not in groups or arg.startswith("~"):
+            continue
+        group, value = match.groups()
+        options = group_options(group)
+        for option in value.split(","):
+            if option not in options:
+                _fail(f"{group}={option} is not an option; allowed: {', '.join(options)}")
+
+
+@hydra.main(version_base=None, config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config")
+def run(cfg: DictConfig) -> float:
+    """Train one job; print a summary line. Returns the final evaluation return (for sweepers)."""
+    from beta_rl.train import train
+
+    # TorchRL logs spec-inference chatter at INFO; the progress bar is the CLI's status line.
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+    try:
+        summary = train(cfg, HydraConfig.get().runtime.output_dir)
+    except ConfigError as err:
+        _fail(str(err))
+    print(
+        f"beta-rl: done | final eval return {summary['final_return']:.1f} | "
+        f"{summary['frames']} frames | {summary['wall_time']:.1f} s | run dir {summary['run_dir']}"
+    )
+    return summary["final_return"]
+
+
+def main() -> None:
+    """Console-script entry point."""
+    check_group_overrides(sys.argv[1:])
+    run()
+
+
+if __name__ == "__main__":
+    main()

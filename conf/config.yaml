@@ -1,0 +1,25 @@
+# beta-rl's root config. Every option group has its own folder; `beta-rl GROUP=OPTION` picks one.
+defaults:
+  - algo: ac          # ac (thesis §4.1)
+  - dist: beta        # beta | gaussian | tanh_normal | truncated_normal
+  - env: pendulum     # pendulum | mountaincar
+  - logger: wandb     # wandb (offline) | csv | tensorboard | none
+  - _self_
+
+seed: 0                            # seeds torch, numpy, the environments and the RBF features
+total_frames: ${env.total_frames}  # environment steps to train for (the env's default budget)
+device: auto                       # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N
+log_interval_frames: 2000          # log training metrics every this many frames
+
+eval:
+  interval_frames: 10000  # evaluate the deterministic policy (mean action) every this many frames
+  episodes: 10            # episodes per evaluation (run in parallel, on seeds apart from training)
+
+hydra:
+  run:
+    dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algo.name}_${dist.name}_${env.name}_s${seed}
+  sweep:
+    dir: runs/sweeps/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${algo.name}_${dist.name}_${env.name}_s${seed}
+  job:
+    chdir: false

@@ -1,0 +1,5 @@
+# Pendulum-v1 (the thesis used Pendulum-v0): swing up and balance; 200-step episodes; one action
+# (torque in [-2, 2]).
+name: pendulum
+id: Pendulum-v1
+total_frames: 400000  # default budget (the default job: under 5 minutes on 2 CPU cores)

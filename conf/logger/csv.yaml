@@ -1,0 +1,2 @@
+# TorchRL's CSVLogger, under <run_dir>/csv (metrics.csv is written whatever the logger).
+backend: csv

@@ -1,0 +1,2 @@
+# No logger beyond the run's own metrics.csv.
+backend: none

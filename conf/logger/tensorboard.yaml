@@ -1,0 +1,2 @@
+# TorchRL's TensorboardLogger, under <run_dir>/tensorboard.
+backend: tensorboard

@@ -1,0 +1,55 @@
+"""Shared fixtures: config composition with Hydra's compose API, and the installed CLI."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+
+logging.getLogger("torchrl").setLevel(logging.WARNING)
+os.environ.setdefault("WANDB_MODE", "offline")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def compose_config(*overrides: str):
+    """The config ``beta-rl`` would build for these command-line overrides."""
+    with initialize_config_module("beta_rl.conf", version_base=None):
+        return compose("config", overrides=list(overrides))
+
+
+def beta_rl_command() -> list[str]:
+    """The installed console script next to this interpreter, else ``python cli.py``."""
+    script = Path(sys.executable).with_name("beta-rl")
+    if script.exists():
+        return [str(script)]
+    found = shutil.which("beta-rl")
+    return [found] if found else [sys.executable, str(ROOT / "cli.py")]
+
+
+def run_cli(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_MODE": "offline", "MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [*beta_rl_command(), *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+@pytest.fixture
+def cli(tmp_path):
+    """Run ``beta-rl`` with its output directory under ``tmp_path``."""
+
+    def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+        return run_cli(*args, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path, timeout=timeout)
+
+    return _run

@@ -1,0 +1,126 @@
+"""Config composition, validation and the command line (subprocess runs of the real app)."""
+
+from __future__ import annotations
+
+import pytest
+from omegaconf import OmegaConf
+
+from beta_rl.errors import ConfigError
+from beta_rl.train import validate
+from cli import group_options
+from tests.conftest import compose_config
+
+GROUPS = ("algo", "dist", "env", "logger")
+
+
+@pytest.mark.parametrize("override", [f"{g}={o}" for g in GROUPS for o in group_options(g)])
+def test_every_group_option_composes_and_validates(override):
+    cfg = compose_config(override)
+    group, option = override.split("=")
+    assert cfg[group].get("name", cfg[group].get("backend")) == option
+    validate(cfg)
+
+
+def test_defaults_are_the_papers_settings():
+    cfg = compose_config()
+    assert (cfg.algo.name, cfg.dist.name, cfg.env.name, cfg.logger.backend) == (
+        "ac",
+        "beta",
+        "pendulum",
+        "wandb",
+    )
+    assert cfg.logger.mode == "offline"
+    assert cfg.algo.gamma == 0.995 and cfg.algo.entropy_coeff == 0.001  # thesis §4
+    assert cfg.algo.rbf.components * len(cfg.algo.rbf.bandwidths) == 400  # §4.1
+    assert cfg.device == "auto"
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("total_frames=-1", "total_frames=-1: must be an integer >= 1"),
+        ("total_frames=0", "total_frames=0: must be an integer >= 1"),
+        ("seed=abc", "seed=abc: must be an integer >= 0"),
+        ("seed=1.5", "seed=1.5: must be an integer >= 0"),
+        ("device=tpu", "device=tpu; allowed: auto, cpu, cuda, cuda:N, mps"),
+        ("algo.lr_actor=-0.1", "algo.lr_actor=-0.1: must be > 0.0"),
+        ("algo.gamma=1.5", "algo.gamma=1.5: must be > 0.0 and <= 1.0"),
+        ("eval.episodes=0", "eval.episodes=0: must be an integer >= 1"),
+        ("logger.backend=mlflow", "logger.backend=mlflow; allowed: wandb, csv, tensorboard, none"),
+    ],
+)
+def test_bad_values_raise_one_line_errors(override, message):
+    with pytest.raises(ConfigError) as err:
+        validate(compose_config(override))
+    assert str(err.value) == message
+
+
+def test_float_budgets_with_integral_values_are_accepted():
+    validate(compose_config("total_frames=1e5"))
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (
+            ["dist=nope"],
+            "dist=nope is not an option; allowed: beta, gaussian, tanh_normal, truncated_normal",
+        ),
+        (["-m", "env=pendulum,moon"], "env=moon is not an option; allowed: mountaincar, pendulum"),
+        (["total_frames=-1"], "total_frames=-1: must be an integer >= 1"),
+        (["seed=abc"], "seed=abc: must be an integer >= 0"),
+        (
+            ["dist=gaussian", "dist.clip=sideways", "total_frames=10"],
+            "dist.clip=sideways; allowed: env, action",
+        ),
+    ],
+)
+def test_cli_user_errors_are_one_line_with_exit_code_2(cli, args, expected):
+    result = cli(*args)
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines == [f"beta-rl: error: {expected}"], result.stderr
+    assert "Traceback" not in result.stdout + result.stderr
+
+
+SMOKE = [
+    ["dist=beta"],
+    ["dist=gaussian", "dist.clip=env"],
+    ["dist=gaussian", "dist.clip=action"],
+    ["dist=tanh_normal"],
+    ["dist=truncated_normal"],
+]
+
+
+@pytest.mark.parametrize("env", ["pendulum", "mountaincar"])
+@pytest.mark.parametrize("dist_args", SMOKE, ids=lambda a: "-".join(x.split("=")[1] for x in a))
+def test_cli_smoke_run(cli, tmp_path, env, dist_args):
+    result = cli(
+        "algo=ac",
+        f"env={env}",
+        *dist_args,
+        "total_frames=600",
+        "logger=csv",
+        "eval.interval_frames=300",
+        "eval.episodes=2",
+        "log_interval_frames=160",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    run = tmp_path / "run"
+    summary = [line for line in result.stdout.splitlines() if line.startswith("beta-rl: done")]
+    assert len(summary) == 1 and f"run dir {run}" in summary[0]
+    assert (run / "learning_curve.png").stat().st_size > 1000
+    metrics = (run / "metrics.csv").read_text()
+    for key in (
+        "train/frames",
+        "time/steps_per_second",
+        "loss/objective",
+        "loss/critic",
+        "policy/entropy",
+        "eval/return",
+    ):
+        assert key in metrics
+    assert ("policy/alpha" in metrics) == (dist_args[0] == "dist=beta")
+    assert (run / "csv").is_dir()
+    cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
+    assert cfg.env.name == env

@@ -1,0 +1,105 @@
+"""The env factory (real gymnasium tasks through TorchRL) and the §4.1 actor-critic loss."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torchrl.envs.utils import check_env_specs
+
+from beta_rl.envs import make_env, max_episode_steps, observation_samples
+from beta_rl.errors import ConfigError
+from beta_rl.objectives import ActorCriticLoss
+from beta_rl.trainers.actor_critic import build
+
+MOUNTAINCAR = OmegaConf.create({"name": "mountaincar", "id": "MountainCarContinuous-v0"})
+PENDULUM = OmegaConf.create({"name": "pendulum", "id": "Pendulum-v1"})
+
+
+@pytest.mark.parametrize("cfg", [MOUNTAINCAR, PENDULUM], ids=["mountaincar", "pendulum"])
+def test_make_env_passes_torchrl_checks(cfg):
+    env = make_env(cfg, num_envs=3, seed=0)
+    assert env.batch_size == (3,)
+    check_env_specs(env)
+    assert max_episode_steps(cfg) in (200, 999)
+
+
+def test_env_receives_the_clipped_action_and_the_data_keeps_the_policy_action():
+    outs = []
+    for value in (5.0, 1.0):
+        env = make_env(MOUNTAINCAR, num_envs=2, seed=7)
+        td = env.reset()
+        td["action"] = torch.full((2, 1), value)
+        outs.append(env.step(td))
+    torch.testing.assert_close(outs[0]["next", "observation"], outs[1]["next", "observation"])
+    assert (outs[0]["action"] == 5.0).all(), (
+        "the stored action is the unclipped one (§3.2, approach 1)"
+    )
+
+
+def test_nan_action_is_rejected():
+    env = make_env(PENDULUM, num_envs=1, seed=0)
+    td = env.reset()
+    td["action"] = torch.full((1, 1), float("nan"))
+    with pytest.raises(ValueError, match="NaN action"):
+        env.step(td)
+
+
+def test_unknown_env_id_is_a_config_error():
+    with pytest.raises(ConfigError, match="env.id=NoSuchEnv-v9"):
+        make_env(OmegaConf.create({"name": "x", "id": "NoSuchEnv-v9"}))
+
+
+def test_observation_samples_cover_a_bounded_space():
+    env = make_env(PENDULUM, num_envs=2, seed=0)
+    x = observation_samples(env, 1000, seed=0)
+    assert x.shape == (1000, 3)
+    assert x[:, 2].min() < -6 and x[:, 2].max() > 6  # θ̇ spans [-8, 8]
+
+
+def _setup(dist="beta"):
+    cfg = OmegaConf.create(
+        {
+            "seed": 0,
+            "dist": {"name": dist},
+            "algo": {"rbf": {"bandwidths": [5.0, 2.0, 1.0, 0.5], "components": 100}},
+        }
+    )
+    env = make_env(PENDULUM, num_envs=8, seed=0)
+    actor, critic = build(cfg, env.action_spec_unbatched, observation_samples(env, 1000, 0))
+    # Non-zero critic weights, so V(s') matters.
+    torch.nn.init.normal_(critic.module[1].weight, std=1.0)
+    with torch.no_grad():
+        batch = env.rollout(3, actor, break_when_any_done=False)
+    return actor, critic, batch
+
+
+@pytest.mark.parametrize("terminated", [False, True])
+def test_advantage_is_the_one_step_td_error(terminated):
+    actor, critic, batch = _setup()
+    batch["next", "terminated"][:] = terminated
+    batch["next", "done"][:] = terminated
+    gamma = 0.9
+    loss = ActorCriticLoss(actor, critic, gamma=gamma)
+    out = loss(batch)
+    with torch.no_grad():
+        v = critic(batch.clone())["state_value"]
+        v_next = critic(batch["next"].clone())["state_value"]
+    delta = batch["next", "reward"] + gamma * v_next * (0.0 if terminated else 1.0) - v
+    assert out["advantage_mean"].item() == pytest.approx(delta.mean().item(), rel=1e-4, abs=1e-4)
+    expected_critic = ((v - (delta + v)) ** 2).mean()  # (V(s) − target)², target = δ + V(s)
+    assert out["loss_critic"].item() == pytest.approx(expected_critic.item(), rel=1e-4)
+
+
+def test_gradients_reach_only_their_own_networks():
+    actor, critic, batch = _setup("gaussian")
+    loss = ActorCriticLoss(actor, critic)
+    out = loss(batch)
+    out["loss_critic"].backward(retain_graph=True)
+    assert all(p.grad is None or (p.grad == 0).all() for p in actor.parameters())
+    assert any(p.grad is not None and (p.grad != 0).any() for p in critic.parameters())
+    for p in critic.parameters():
+        p.grad = None
+    (out["loss_objective"] + out["loss_entropy"]).backward()
+    assert all(p.grad is None or (p.grad == 0).all() for p in critic.parameters())
+    assert any(p.grad is not None and (p.grad != 0).any() for p in actor.parameters())
