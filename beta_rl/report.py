@@ -1,19 +1,26 @@
-"""Figures from runs' ``metrics.csv`` files."""
+"""Figures and tables from runs' ``metrics.csv`` files.
+
+``python -m beta_rl.report SWEEP_DIR`` groups the finished runs of a sweep by their overrides
+(seed aside), draws one panel per environment with mean ± 1 std over seeds against frames, and
+writes ``report.png`` and ``report.md`` (final return, mean ± std, per group) into SWEEP_DIR.
+"""
 
 from __future__ import annotations
 
+import argparse
+import sys
+import warnings
+from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
+from omegaconf import OmegaConf
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from beta_rl.loggers import read_metrics
 
-from beta_rl.loggers import read_metrics  # noqa: E402
-
-__all__ = ["aggregate", "plot_learning_curve"]
+__all__ = ["aggregate", "find_runs", "plot_learning_curve", "report"]
 
 
 def plot_learning_curve(run_dir: str | Path, title: str = "") -> Path:
@@ -21,7 +28,8 @@ def plot_learning_curve(run_dir: str | Path, title: str = "") -> Path:
     returns against environment frames."""
     run_dir = Path(run_dir)
     series = read_metrics(run_dir)
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    fig = Figure(figsize=(6, 3.6), dpi=100)
+    ax = fig.subplots()
     for key, label, style in (
         ("train/episode_return", "train (stochastic)", dict(alpha=0.5, lw=1)),
         ("eval/return", "eval (mean action)", dict(lw=2, marker="o", ms=3)),
@@ -37,7 +45,6 @@ def plot_learning_curve(run_dir: str | Path, title: str = "") -> Path:
     fig.tight_layout()
     out = run_dir / "learning_curve.png"
     fig.savefig(out)
-    plt.close(fig)
     return out
 
 
@@ -59,3 +66,81 @@ def aggregate(
         grid = curves[0][0][curves[0][0] <= end]
     values = np.stack([np.interp(grid, x, y) for x, y in curves])
     return grid, values.mean(0), values.std(0)
+
+
+def find_runs(sweep_dir: str | Path) -> dict[str, dict[str, list[Path]]]:
+    """Finished runs under ``sweep_dir`` as ``{env: {group label: [run dirs]}}``.
+
+    A run is finished when it has written ``learning_curve.png`` (the last thing a run does);
+    others are skipped with a warning. The label is the run's overrides minus ``seed``, ``env`` and
+    every override all runs share.
+    """
+    runs = []
+    for overrides_file in sorted(Path(sweep_dir).glob("**/.hydra/overrides.yaml")):
+        run = overrides_file.parent.parent
+        if not (run / "learning_curve.png").exists():
+            warnings.warn(f"skipping unfinished run {run}", stacklevel=2)
+            continue
+        overrides = dict(o.split("=", 1) for o in OmegaConf.load(overrides_file))
+        env = OmegaConf.load(run / ".hydra" / "config.yaml").env.name
+        runs.append((run, env, overrides))
+    if not runs:
+        return {}
+    shared = set.intersection(*(set(o.items()) for _, _, o in runs))
+    groups: dict[str, dict[str, list[Path]]] = defaultdict(lambda: defaultdict(list))
+    for run, env, overrides in runs:
+        label = " ".join(
+            f"{k}={v}"
+            for k, v in overrides.items()
+            if k not in ("seed", "env") and (k, v) not in shared
+        )
+        groups[env][label or "runs"].append(run)
+    return {env: dict(g) for env, g in groups.items()}
+
+
+def report(sweep_dir: str | Path, metric: str = "eval/return") -> tuple[Path, Path]:
+    """Write ``report.png`` (one panel per env, mean ± 1 std over seeds) and ``report.md``."""
+    sweep_dir = Path(sweep_dir)
+    groups = find_runs(sweep_dir)
+    if not groups:
+        raise FileNotFoundError(f"no finished runs under {sweep_dir}")
+    fig = Figure(figsize=(5.5 * len(groups), 3.8), dpi=100)
+    axes = fig.subplots(1, len(groups), squeeze=False)
+    lines = [f"| env | group | seeds | final {metric} (mean ± std) |", "| --- | --- | --- | --- |"]
+    for ax, (env, by_label) in zip(axes[0], sorted(groups.items()), strict=True):
+        for label, dirs in sorted(by_label.items()):
+            x, mean, std = aggregate(dirs, metric)
+            ax.plot(x, mean, label=f"{label} (n={len(dirs)})")
+            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+            finals = np.array([read_metrics(d)[metric][-1][1] for d in dirs])
+            lines.append(
+                f"| {env} | {label} | {len(dirs)} | {finals.mean():.1f} ± {finals.std():.1f} |"
+            )
+        ax.set_title(env)
+        ax.set_xlabel("environment frames")
+        ax.set_ylabel(metric)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    png, md = sweep_dir / "report.png", sweep_dir / "report.md"
+    fig.savefig(png)
+    md.write_text("\n".join(lines) + "\n")
+    return png, md
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m beta_rl.report", description=__doc__)
+    parser.add_argument("sweep_dir", type=Path)
+    parser.add_argument("--metric", default="eval/return")
+    args = parser.parse_args(argv)
+    try:
+        png, md = report(args.sweep_dir, args.metric)
+    except (FileNotFoundError, KeyError) as err:
+        print(f"beta-rl-report: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    print(md.read_text(), end="")
+    print(f"wrote {png} and {md}")
+
+
+if __name__ == "__main__":
+    main()

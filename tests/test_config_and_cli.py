@@ -124,3 +124,16 @@ def test_cli_smoke_run(cli, tmp_path, env, dist_args):
     assert (run / "csv").is_dir()
     cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
     assert cfg.env.name == env
+
+
+@pytest.mark.parametrize("logger, produced", [("wandb", "wandb"), ("tensorboard", "tensorboard")])
+def test_cli_loggers_work_offline(cli, tmp_path, logger, produced):
+    result = cli(
+        f"logger={logger}", "total_frames=320", "eval.episodes=2", "eval.interval_frames=160"
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    run = tmp_path / "run"
+    assert (run / produced).is_dir() and any((run / produced).iterdir())
+    assert "eval/return" in (run / "metrics.csv").read_text()
+    if logger == "wandb":
+        assert list((run / "wandb").glob("offline-run-*")), "wandb ran offline, no account needed"

@@ -86,7 +86,9 @@ def train(cfg: DictConfig, device: torch.device, logger) -> dict[str, float]:
     progress = Progress(iterations * num_envs)
     log_every = max(1, int(cfg.log_interval_frames) // num_envs)
     eval_every = max(1, int(cfg.eval.interval_frames) // num_envs)
-    frames, last_eval = 0, float("nan")
+    frames = 0
+    last_eval = evaluate(eval_env, actor, horizon)  # the untrained policy: the curves' start
+    logger.log({"eval/return": last_eval}, 0)
     finished: list = []
     t0, frames0 = time.perf_counter(), 0
     for it, batch in enumerate(collector, start=1):

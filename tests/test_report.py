@@ -1,0 +1,38 @@
+"""A small real multirun sweep, then the report on its directory."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from beta_rl.loggers import read_metrics
+from beta_rl.report import find_runs, report
+from tests.conftest import run_cli
+
+
+def test_sweep_then_report_agrees_with_the_runs(tmp_path):
+    sweep = tmp_path / "sweep"
+    result = run_cli(
+        "-m",
+        "dist=beta,gaussian",
+        "seed=0,1",
+        "total_frames=320",
+        "logger=none",
+        "eval.episodes=2",
+        "eval.interval_frames=160",
+        f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.count("beta-rl: done") == 4
+    groups = find_runs(sweep)
+    assert set(groups) == {"pendulum"}
+    assert {k: len(v) for k, v in groups["pendulum"].items()} == {
+        "dist=beta": 2,
+        "dist=gaussian": 2,
+    }
+    png, md = report(sweep)
+    assert png.stat().st_size > 5000
+    table = md.read_text()
+    for label, dirs in groups["pendulum"].items():
+        finals = np.array([read_metrics(d)["eval/return"][-1][1] for d in dirs])
+        assert f"| pendulum | {label} | 2 | {finals.mean():.1f} ± {finals.std():.1f} |" in table
