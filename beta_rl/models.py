@@ -6,8 +6,9 @@ from collections.abc import Sequence
 
 import torch
 from torch import nn
+from torchrl.modules import MLP
 
-__all__ = ["RBFFeatures", "linear_readout"]
+__all__ = ["RBFFeatures", "RunningNorm", "linear_readout", "mlp"]
 
 
 class RBFFeatures(nn.Module):
@@ -78,3 +79,63 @@ def linear_readout(in_features: int, out_features: int) -> nn.Linear:
     nn.init.zeros_(layer.weight)
     nn.init.zeros_(layer.bias)
     return layer
+
+
+class RunningNorm(nn.Module):
+    """Standardize observations with running statistics, clipped to ±``clip``.
+
+    modular_rl's ``ZFilter`` (the preprocessing of the thesis' TRPO runs, §4.2): z = (x − μ)/σ with
+    μ, σ² the mean and variance of every observation seen so far, z clipped to [−5, 5]. The
+    statistics are buffers, so they are saved with the model and sent to collector workers with
+    the policy weights. The trainer calls :meth:`update` after each policy update, so that a batch
+    is always evaluated with the statistics it was collected with.
+
+    Args:
+        size: the observation dimension.
+        clip: the clipping bound (5, modular_rl).
+    """
+
+    def __init__(self, size: int, clip: float = 5.0) -> None:
+        super().__init__()
+        self.clip = clip
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("var", torch.ones(size))
+        self.register_buffer("count", torch.zeros(()))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return ((obs - self.mean) / (self.var + 1e-8).sqrt()).clamp(-self.clip, self.clip)
+
+    @torch.no_grad()
+    def update(self, obs: torch.Tensor) -> None:
+        """Merge the statistics of a batch ``[..., size]`` (Chan et al.'s parallel algorithm),
+        in place so that every module sharing this one sees the new values."""
+        x = obs.reshape(-1, obs.shape[-1]).to(self.mean)
+        n = float(x.shape[0])
+        if n == 0:
+            return
+        batch_mean, batch_var = x.mean(0), x.var(0, unbiased=False)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        new_mean = self.mean + delta * (n / total)
+        m2 = self.var * self.count + batch_var * n + delta**2 * (self.count * n / total)
+        self.mean.copy_(new_mean)
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+
+def mlp(in_features: int, out_features: int, hidden: list[int], out_scale: float = 1.0) -> MLP:
+    """A tanh MLP (TorchRL's ``MLP``) whose last layer's weights are scaled by ``out_scale``.
+
+    A small ``out_scale`` (0.01 for policies, as in modular_rl) starts every state at nearly the
+    same action distribution: the head's output at 0."""
+    net = MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=list(hidden),
+        activation_class=nn.Tanh,
+    )
+    last = [m for m in net.modules() if isinstance(m, nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.mul_(out_scale)
+        last.bias.zero_()
+    return net

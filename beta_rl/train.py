@@ -19,13 +19,17 @@ from beta_rl.policies import DISTS
 
 __all__ = ["resolve_device", "train", "validate"]
 
-ALGOS = ("ac",)
+ALGOS = ("ac", "trpo")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
 
 def _trainer(name: str) -> Callable[..., dict[str, float]]:
     if name == "ac":
         from beta_rl.trainers.actor_critic import train as trainer
+
+        return trainer
+    if name == "trpo":
+        from beta_rl.trainers.trpo import train as trainer
 
         return trainer
     raise ConfigError(f"algo.name={name}; allowed: {', '.join(ALGOS)}")
@@ -92,6 +96,24 @@ def validate(cfg: DictConfig) -> None:
             isinstance(b, bool) or not isinstance(b, (int, float)) or b <= 0 for b in bandwidths
         ):
             raise ConfigError(f"algo.rbf.bandwidths={list(bandwidths)}: must be positive numbers")
+    if algo == "trpo":
+        workers = _get(cfg, "algo.num_workers")
+        if workers != "auto":
+            _integer(cfg, "algo.num_workers", 1)
+        for key in ("envs_per_worker", "frames_per_batch", "cg_iters", "max_backtracks"):
+            _integer(cfg, f"algo.{key}", 1)
+        for key in ("critic_epochs", "critic_minibatch"):
+            _integer(cfg, f"algo.{key}", 1)
+        for key in ("max_kl", "critic_lr", "cg_damping"):
+            _number(cfg, f"algo.{key}", 0.0)
+        _number(cfg, "algo.gamma", 0.0, 1.0)
+        _number(cfg, "algo.lmbda", 0.0, 1.0, open_low=False)
+        _number(cfg, "algo.accept_ratio", 0.0, open_low=False)
+        _number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
+        _integer(cfg, "checkpoint.every_iterations", 1)
+    resume = cfg.get("resume")
+    if resume is not None and not Path(str(resume)).is_file():
+        raise ConfigError(f"resume={resume}: no such checkpoint file")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -127,7 +149,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     logger = RunLogger(cfg.logger, run_dir, name, cfg)
     start = time.perf_counter()
     try:
-        result = trainer(cfg, device, logger)
+        result = trainer(cfg, device, logger, run_dir)
     finally:
         logger.close()
     from beta_rl.report import plot_learning_curve

@@ -1,15 +1,20 @@
 # beta-rl's root config. Every option group has its own folder; `beta-rl GROUP=OPTION` picks one.
 defaults:
-  - algo: ac          # ac (thesis §4.1)
+  - algo: ac          # ac (thesis §4.1) | trpo (§4.2)
   - dist: beta        # beta | gaussian | tanh_normal | truncated_normal
-  - env: pendulum     # pendulum | mountaincar
+  - env: pendulum     # pendulum | mountaincar | inverted_pendulum | inverted_double_pendulum |
+                      # humanoid | hopper | halfcheetah | walker2d | ant
   - logger: wandb     # wandb (offline) | csv | tensorboard | none
   - _self_
 
 seed: 0                            # seeds torch, numpy, the environments and the RBF features
 total_frames: ${env.total_frames}  # environment steps to train for (the env's default budget)
 device: auto                       # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N
-log_interval_frames: 2000          # log training metrics every this many frames
+log_interval_frames: 2000          # log training metrics every this many frames (ac)
+resume: null                       # path of a checkpoint to continue from (trpo)
+
+checkpoint:
+  every_iterations: 10  # write <run_dir>/checkpoints/last.pt every this many iterations and at the end
 
 eval:
   interval_frames: 10000  # evaluate the deterministic policy (mean action) every this many frames

@@ -7,7 +7,7 @@ overhead of the policy over many environments; the final observation of an episo
 
 Transforms, in order: :class:`ClipAction` (the environment receives the action clipped to the
 action spec: how §3.2's approach 1 is realised for every task, including MuJoCo), TorchRL's
-``RewardSum`` (``episode_reward``) and ``StepCounter`` (``step_count``).
+``DoubleToFloat`` (MuJoCo observations are float64), ``RewardSum`` (``episode_reward``) and ``StepCounter`` (``step_count``).
 """
 
 from __future__ import annotations
@@ -19,7 +19,15 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, TensorSpec
-from torchrl.envs import EnvBase, GymWrapper, RewardSum, StepCounter, Transform, TransformedEnv
+from torchrl.envs import (
+    DoubleToFloat,
+    EnvBase,
+    GymWrapper,
+    RewardSum,
+    StepCounter,
+    Transform,
+    TransformedEnv,
+)
 
 from beta_rl.errors import ConfigError
 
@@ -99,7 +107,7 @@ def make_env(
     if isinstance(spec, Bounded):
         low, high = (b.reshape(-1, spec.shape[-1])[0] for b in (spec.space.low, spec.space.high))
         transforms.append(ClipAction(low, high))
-    transforms += [RewardSum(), StepCounter()]
+    transforms += [DoubleToFloat(), RewardSum(), StepCounter()]
     # GymWrapper already returns a TransformedEnv for a vector env: extend it rather than nest.
     env = base if isinstance(base, TransformedEnv) else TransformedEnv(base)
     for t in transforms:

@@ -126,6 +126,7 @@ class PolicyStepInfo:
     line_search_steps: int
     accepted: bool
     cg_residual: float
+    entropy: float
 
     def to_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in self.__dict__.items()}
@@ -333,6 +334,7 @@ class TRPOLoss(LossModule):
         with torch.no_grad():
             fixed = self._dist(tensordict)  # π at θ_old, detached
         old_stored = self._old_dist(tensordict)
+        entropy = _entropy(fixed, tensordict, self).mean().item()
 
         surrogate, _ = self._surrogate(tensordict)
         grads = torch.autograd.grad(surrogate, params)
@@ -348,7 +350,7 @@ class TRPOLoss(LossModule):
         shs = 0.5 * stepdir.dot(fvp(stepdir))
         theta = parameters_to_vector(params).detach()
         if not (shs > 0 and torch.isfinite(shs)):
-            return PolicyStepInfo(0.0, 0.0, 0.0, 0, False, residual)
+            return PolicyStepInfo(0.0, 0.0, 0.0, 0, False, residual, entropy)
         fullstep = stepdir * torch.sqrt(self.max_kl / shs)
         expected_improve = g.dot(fullstep).item()
         base = surrogate.item()
@@ -372,7 +374,7 @@ class TRPOLoss(LossModule):
             vector_to_parameters(new_theta, params)
             improvement, _ = evaluate(new_theta)
             kl = mean_kl(old_stored, self._dist(tensordict), actions).item()
-        return PolicyStepInfo(kl, improvement, expected_improve, steps, accepted, residual)
+        return PolicyStepInfo(kl, improvement, expected_improve, steps, accepted, residual, entropy)
 
 
 def _entropy(dist: D.Distribution, tensordict: TensorDictBase, loss: TRPOLoss) -> torch.Tensor:

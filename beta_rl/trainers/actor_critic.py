@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
@@ -53,7 +54,7 @@ def build(cfg: DictConfig, action_spec, obs_samples: torch.Tensor):
     return actor, critic
 
 
-def train(cfg: DictConfig, device: torch.device, logger) -> dict[str, float]:
+def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
     """Train the §4.1 actor-critic; returns the final evaluation return and the frame count."""
     algo = cfg.algo
     num_envs = int(algo.num_envs)

@@ -3,3 +3,4 @@
 name: mountaincar
 id: MountainCarContinuous-v0
 total_frames: 400000  # default budget
+trpo_frames_per_batch: 10000  # TRPO frames per batch (this project's choice: 10 episodes)

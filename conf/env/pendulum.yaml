@@ -3,3 +3,4 @@
 name: pendulum
 id: Pendulum-v1
 total_frames: 400000  # default budget (the default job: under 5 minutes on 2 CPU cores)
+trpo_frames_per_batch: 5000  # TRPO frames per batch (this project's choice)

@@ -1,0 +1,206 @@
+"""The TRPO training loop (thesis §4.2, on-policy): collect → GAE → natural-gradient step →
+critic fit → observation statistics → push weights → log / evaluate / checkpoint.
+
+Collection runs ``algo.num_workers`` processes (TorchRL's ``MultiSyncCollector``), each stepping
+``algo.envs_per_worker`` copies of the task in one gymnasium ``SyncVectorEnv``, so that the
+per-call cost of the policy is shared by many environments (1 worker: a plain ``Collector`` in
+the main process). The learner runs in the main process.
+
+The value function is a 64-64 tanh MLP fitted to the GAE value targets with Adam minibatch epochs
+after each policy step. modular_rl fits it with L-BFGS on the whole batch; Adam minibatches cost
+the same per sample whatever the batch size (50,000 frames on Humanoid) and are what current TRPO
+implementations (Tianshou, sb3-contrib) use.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from functools import partial
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.modules import ValueOperator
+
+from beta_rl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from beta_rl.envs import make_env, max_episode_steps
+from beta_rl.models import RunningNorm, mlp
+from beta_rl.objectives.trpo import TRPOLoss
+from beta_rl.policies import make_actor
+from beta_rl.trainers.common import Progress, episode_metrics, evaluate, policy_metrics
+
+__all__ = ["build", "train"]
+
+
+def build(cfg: DictConfig, obs_dim: int, action_spec):
+    """Actor and critic: ``RunningNorm`` (shared) → 64-64 tanh MLP → head / value."""
+    hidden = list(cfg.algo.hidden)
+    norm = RunningNorm(obs_dim)
+    action_dim = action_spec.shape[-1]
+    actor = make_actor(
+        nn.Sequential(norm, mlp(obs_dim, 2 * action_dim, hidden, out_scale=0.01)),
+        action_spec,
+        cfg.dist.name,
+        clip=cfg.dist.get("clip", "env"),
+        sigma=cfg.dist.get("sigma", "softplus"),
+    )
+    critic = ValueOperator(nn.Sequential(norm, mlp(obs_dim, 1, hidden)), in_keys=["observation"])
+    return actor, critic, norm
+
+
+def num_workers(cfg: DictConfig) -> int:
+    value = cfg.algo.num_workers
+    return max(1, os.cpu_count() or 1) if value == "auto" else int(value)
+
+
+def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
+    """Train TRPO; returns the final evaluation return and the frame count."""
+    algo = cfg.algo
+    seed = int(cfg.seed)
+    workers, per_worker = num_workers(cfg), int(algo.envs_per_worker)
+    n_envs = workers * per_worker
+    steps = math.ceil(int(algo.frames_per_batch) / n_envs)  # time steps per env and batch
+    frames_per_batch = steps * n_envs
+    probe = make_env(cfg.env, num_envs=1, seed=seed)
+    obs_dim = probe.observation_spec["observation"].shape[-1]
+    actor, critic, norm = build(cfg, obs_dim, probe.action_spec_unbatched)
+    probe.close()
+    loss = TRPOLoss(
+        actor,
+        critic,
+        max_kl=float(algo.max_kl),
+        cg_iters=int(algo.cg_iters),
+        cg_damping=float(algo.cg_damping),
+        max_backtracks=int(algo.max_backtracks),
+        accept_ratio=float(algo.accept_ratio),
+        entropy_coeff=float(algo.entropy_coeff),
+        gamma=float(algo.gamma),
+        lmbda=float(algo.lmbda),
+    ).to(device)
+    critic_optim = torch.optim.Adam(critic.parameters(), lr=float(algo.critic_lr))
+    frames, iteration = 0, 0
+    if cfg.get("resume"):
+        state = load_checkpoint(cfg.resume)
+        loss.load_state_dict(state["loss"])
+        critic_optim.load_state_dict(state["critic_optim"])
+        set_rng_state(state["rng"])
+        frames, iteration = int(state["frames"]), int(state["iteration"])
+    total = int(cfg.total_frames)
+    iterations = max(0, math.ceil((total - frames) / frames_per_batch))
+    last_eval = float("nan")
+    if iterations == 0:
+        return {"final_return": last_eval, "frames": frames}
+
+    factories = [
+        partial(make_env, cfg.env, per_worker, seed + 1000 * (w + 1) + iteration)
+        for w in range(workers)
+    ]
+    common = dict(
+        frames_per_batch=frames_per_batch,
+        total_frames=iterations * frames_per_batch,
+        device="cpu",
+        storing_device="cpu",
+    )
+    if workers == 1:
+        collector = Collector(
+            factories[0](), actor, auto_register_policy_transforms=False, **common
+        )
+    else:
+        collector = MultiSyncCollector(factories, actor, cat_results="stack", **common)
+    eval_env = make_env(cfg.env, num_envs=int(cfg.eval.episodes), seed=seed + 10_000)
+    horizon = max_episode_steps(cfg.env)
+    eval_every = max(1, int(cfg.eval.interval_frames) // frames_per_batch)
+    ckpt_every = int(cfg.checkpoint.every_iterations)
+    ckpt_path = Path(run_dir) / "checkpoints" / "last.pt"
+
+    def checkpoint() -> None:
+        save_checkpoint(
+            ckpt_path,
+            {
+                "config": OmegaConf.to_container(cfg, resolve=True),
+                "loss": loss.state_dict(),
+                "critic_optim": critic_optim.state_dict(),
+                "rng": rng_state(),
+                "frames": frames,
+                "iteration": iteration,
+            },
+        )
+
+    progress = Progress(total)
+    progress.update(frames)
+    if frames == 0:
+        last_eval = evaluate(eval_env, actor, horizon)
+        logger.log({"eval/return": last_eval}, 0)
+    t_collect = time.perf_counter()
+    try:
+        for batch in collector:
+            t_update = time.perf_counter()
+            batch = batch.reshape(-1, batch.shape[-1]).to(device)  # [envs, time]
+            iteration += 1
+            frames += batch.numel()
+            loss.compute_advantage(batch)
+            flat = batch.reshape(-1)
+            info = loss.policy_step(flat)
+            critic_loss = fit_critic(
+                loss, critic_optim, flat, int(algo.critic_epochs), int(algo.critic_minibatch)
+            )
+            norm.update(flat["observation"])
+            collector.update_policy_weights_()
+            now = time.perf_counter()
+            ep = episode_metrics(batch)
+            metrics = {
+                "train/frames": frames,
+                "time/steps_per_second": batch.numel() / (now - t_collect),
+                "time/collect_s": t_update - t_collect,
+                "time/update_s": now - t_update,
+                "loss/critic": critic_loss,
+                "trpo/kl": info.kl,
+                "trpo/improvement": info.improvement,
+                "trpo/expected_improvement": info.expected_improvement,
+                "trpo/line_search_steps": info.line_search_steps,
+                "trpo/accepted": float(info.accepted),
+                "trpo/cg_residual": info.cg_residual,
+                "policy/entropy": info.entropy,
+                **policy_metrics(flat, cfg.dist.name),
+            }
+            if ep["returns"].numel():
+                metrics["train/episode_return"] = ep["returns"].mean().item()
+                metrics["train/episode_length"] = ep["lengths"].float().mean().item()
+            logger.log(metrics, frames)
+            progress.update(batch.numel())
+            progress.set_return(metrics.get("train/episode_return"))
+            if iteration % eval_every == 0 or frames >= total:
+                last_eval = evaluate(eval_env, actor, horizon)
+                logger.log({"eval/return": last_eval}, frames)
+                progress.set_eval(last_eval)
+            if iteration % ckpt_every == 0 or frames >= total:
+                checkpoint()
+            t_collect = time.perf_counter()
+    finally:
+        progress.close()
+        collector.shutdown()
+        eval_env.close()
+    return {"final_return": last_eval, "frames": frames}
+
+
+def fit_critic(
+    loss: TRPOLoss, optim: torch.optim.Optimizer, batch, epochs: int, minibatch: int
+) -> float:
+    """Adam minibatch epochs on (V(s) − V^target)²; returns the last epoch's mean loss."""
+    n = batch.numel()
+    last = 0.0
+    for _ in range(epochs):
+        perm = torch.randperm(n, device=batch.device)
+        total, count = 0.0, 0
+        for start in range(0, n, minibatch):
+            value_loss = loss.loss_critic(batch[perm[start : start + minibatch]])
+            optim.zero_grad(set_to_none=True)
+            value_loss.backward()
+            optim.step()
+            total, count = total + value_loss.item(), count + 1
+        last = total / max(count, 1)
+    return last

@@ -1,0 +1,5 @@
+# Walker2d-v5 (gymnasium MuJoCo; the thesis used the v1 tasks): walk forward; 1000-step episodes; 6 actions.
+name: walker2d
+id: Walker2d-v5
+total_frames: 1000000  # default budget
+trpo_frames_per_batch: 25000  # TRPO frames per batch (between the battery values; not given by the thesis)
