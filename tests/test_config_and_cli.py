@@ -8,7 +8,7 @@ from omegaconf import OmegaConf
 from beta_rl.errors import ConfigError
 from beta_rl.train import validate
 from cli import group_options
-from tests.conftest import compose_config
+from tests.conftest import compose_config, run_cli
 
 GROUPS = ("algo", "dist", "env", "logger")
 
@@ -84,46 +84,53 @@ def test_cli_user_errors_are_one_line_with_exit_code_2(cli, args, expected):
 
 
 SMOKE = [
-    ["dist=beta"],
-    ["dist=gaussian", "dist.clip=env"],
-    ["dist=gaussian", "dist.clip=action"],
-    ["dist=tanh_normal"],
-    ["dist=truncated_normal"],
+    # One multirun (one subprocess, one start-up) per group of env × dist combinations.
+    ["env=pendulum,mountaincar", "dist=beta,gaussian,tanh_normal,truncated_normal"],
+    ["env=pendulum,mountaincar", "dist=gaussian", "dist.clip=action"],
 ]
 
 
-@pytest.mark.parametrize("env", ["pendulum", "mountaincar"])
-@pytest.mark.parametrize("dist_args", SMOKE, ids=lambda a: "-".join(x.split("=")[1] for x in a))
-def test_cli_smoke_run(cli, tmp_path, env, dist_args):
-    result = cli(
+@pytest.mark.parametrize("grid", SMOKE, ids=["all-dists", "gaussian-clip-action"])
+def test_cli_smoke_runs_every_env_and_dist(tmp_path, grid):
+    sweep = tmp_path / "sweep"
+    result = run_cli(
+        "-m",
         "algo=ac",
-        f"env={env}",
-        *dist_args,
+        *grid,
         "total_frames=600",
+        "algo.num_envs=2",
         "logger=csv",
         "eval.interval_frames=300",
         "eval.episodes=2",
         "log_interval_frames=160",
+        f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr[-3000:]
-    run = tmp_path / "run"
-    summary = [line for line in result.stdout.splitlines() if line.startswith("beta-rl: done")]
-    assert len(summary) == 1 and f"run dir {run}" in summary[0]
-    assert (run / "learning_curve.png").stat().st_size > 1000
-    metrics = (run / "metrics.csv").read_text()
-    for key in (
-        "train/frames",
-        "time/steps_per_second",
-        "loss/objective",
-        "loss/critic",
-        "policy/entropy",
-        "eval/return",
-    ):
-        assert key in metrics
-    assert ("policy/alpha" in metrics) == (dist_args[0] == "dist=beta")
-    assert (run / "csv").is_dir()
-    cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
-    assert cfg.env.name == env
+    runs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    n_jobs = 8 if len(grid) == 2 else 2
+    summaries = [line for line in result.stdout.splitlines() if line.startswith("beta-rl: done")]
+    assert len(runs) == len(summaries) == n_jobs
+    for run in runs:
+        cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
+        assert any(f"run dir {run}" in line for line in summaries)
+        assert (run / "learning_curve.png").stat().st_size > 1000
+        metrics = (run / "metrics.csv").read_text()
+        for key in (
+            "train/frames",
+            "time/steps_per_second",
+            "loss/objective",
+            "loss/critic",
+            "policy/entropy",
+            "eval/return",
+        ):
+            assert key in metrics, (run, key)
+        # 300 steps per copy: Pendulum's 200-step episodes end, MountainCar's 999-step ones do not.
+        assert ("train/episode_return" in metrics) == (cfg.env.name == "pendulum")
+        assert ("policy/alpha" in metrics) == (cfg.dist.name == "beta")
+        assert (run / "csv").is_dir()
+        if len(grid) == 3:
+            assert cfg.dist.clip == "action"
 
 
 @pytest.mark.parametrize("logger, produced", [("wandb", "wandb"), ("tensorboard", "tensorboard")])
