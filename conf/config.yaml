@@ -19,6 +19,7 @@ checkpoint:
 eval:
   interval_frames: 10000  # evaluate the deterministic policy (mean action) every this many frames
   episodes: 10            # episodes per evaluation (run in parallel, on seeds apart from training)
+  video: false            # save one evaluation episode as <run_dir>/eval.gif at the end
 
 hydra:
   run:

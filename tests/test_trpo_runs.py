@@ -8,7 +8,7 @@ from beta_rl.checkpoint import load_checkpoint
 from beta_rl.errors import ConfigError
 from beta_rl.loggers import read_metrics
 from beta_rl.train import train
-from tests.conftest import compose_config
+from tests.conftest import compose_config, run_cli
 
 TINY = (
     "algo=trpo",
@@ -67,3 +67,29 @@ def test_resume_errors_are_one_line(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ConfigError, match="not a readable checkpoint"):
         train(compose_config(*TINY, "env=pendulum", f"resume={bad}"), tmp_path / "r")
+
+
+def test_eval_video_is_saved(tmp_path):
+    cfg = compose_config(
+        *TINY, "env=inverted_pendulum", "eval.video=true", "+env.kwargs={max_episode_steps: 20}"
+    )
+    train(cfg, tmp_path)
+    gif = tmp_path / "eval.gif"
+    assert gif.stat().st_size > 1000 and gif.read_bytes()[:3] == b"GIF"
+
+
+def test_eval_video_without_a_renderer_fails_at_once(tmp_path):
+    result = run_cli(
+        *TINY,
+        "env=inverted_pendulum",
+        "eval.video=true",
+        f"hydra.run.dir={tmp_path}/run",
+        cwd=tmp_path,
+        env={"MUJOCO_GL": "glfw", "DISPLAY": ""},
+    )
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert (
+        len(lines) == 1
+        and "eval.video=true: env.id=InvertedPendulum-v5 cannot render here" in lines[0]
+    )

@@ -12,6 +12,7 @@ action spec: how §3.2's approach 1 is realised for every task, including MuJoCo
 
 from __future__ import annotations
 
+import os
 from functools import partial
 
 import gymnasium as gym
@@ -30,6 +31,10 @@ from torchrl.envs import (
 )
 
 from beta_rl.errors import ConfigError
+
+# Headless MuJoCo rendering (eval videos) needs EGL or OSMesa; GLFW, MuJoCo's default, needs a
+# display. A user's own MUJOCO_GL wins. It must be set before MuJoCo's renderer is imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 __all__ = ["ClipAction", "make_env", "max_episode_steps", "observation_samples"]
 

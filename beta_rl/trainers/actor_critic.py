@@ -25,7 +25,14 @@ from beta_rl.envs import make_env, max_episode_steps, observation_samples
 from beta_rl.models import RBFFeatures, linear_readout
 from beta_rl.objectives import ActorCriticLoss
 from beta_rl.policies import make_actor
-from beta_rl.trainers.common import Progress, episode_metrics, evaluate, policy_metrics
+from beta_rl.trainers.common import (
+    Progress,
+    check_rendering,
+    episode_metrics,
+    evaluate,
+    policy_metrics,
+    record_video,
+)
 
 __all__ = ["train"]
 
@@ -58,6 +65,8 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     """Train the §4.1 actor-critic; returns the final evaluation return and the frame count."""
     algo = cfg.algo
     num_envs = int(algo.num_envs)
+    if cfg.eval.video:
+        check_rendering(cfg.env)
     env = make_env(cfg.env, num_envs=num_envs, seed=int(cfg.seed))
     eval_env = make_env(cfg.env, num_envs=int(cfg.eval.episodes), seed=int(cfg.seed) + 10_000)
     obs = observation_samples(env, int(algo.rbf.samples), int(cfg.seed))
@@ -125,6 +134,8 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     progress.close()
     collector.shutdown()
     eval_env.close()
+    if cfg.eval.video:
+        record_video(cfg.env, actor, Path(run_dir) / "eval.gif", horizon, int(cfg.seed) + 20_000)
     return {"final_return": last_eval, "frames": frames}
 
 

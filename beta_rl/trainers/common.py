@@ -3,15 +3,29 @@
 from __future__ import annotations
 
 import sys
+import warnings
+from pathlib import Path
 
+import gymnasium as gym
+import imageio.v2 as imageio
+import numpy as np
 import torch
-from tensordict import TensorDictBase
+from omegaconf import DictConfig
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from tqdm import tqdm
 
+from beta_rl.errors import ConfigError
 from beta_rl.policies import param_keys
 
-__all__ = ["Progress", "episode_metrics", "evaluate", "policy_metrics"]
+__all__ = [
+    "Progress",
+    "check_rendering",
+    "episode_metrics",
+    "evaluate",
+    "policy_metrics",
+    "record_video",
+]
 
 
 class Progress:
@@ -73,3 +87,52 @@ def evaluate(env: EnvBase, actor, max_steps: int) -> float:
     done = td["next", "done"].squeeze(-1).int()
     first_episode = (done.cumsum(-1) - done) == 0
     return (reward * first_episode).sum(-1).mean().item()
+
+
+def _render_env(env_cfg: DictConfig) -> gym.Env:
+    return gym.make(env_cfg.id, render_mode="rgb_array", **dict(env_cfg.get("kwargs") or {}))
+
+
+def check_rendering(env_cfg: DictConfig) -> None:
+    """Fail at the start of a run, not its end, when ``eval.video=true`` cannot render here."""
+    try:
+        with warnings.catch_warnings():  # GLFW warns before it fails; the error below says it all
+            warnings.simplefilter("ignore")
+            env = _render_env(env_cfg)
+            env.reset(seed=0)
+            frame = env.render()
+            env.close()
+    except Exception as err:  # GL/EGL/OSMesa failures come in many types
+        raise ConfigError(
+            f"eval.video=true: env.id={env_cfg.id} cannot render here ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else ''}); MuJoCo needs MUJOCO_GL=egl or "
+            "MUJOCO_GL=osmesa with the matching library installed, or set eval.video=false"
+        ) from None
+    if frame is None:
+        raise ConfigError(f"eval.video=true: env.id={env_cfg.id} rendered no frame")
+
+
+@torch.no_grad()
+def record_video(
+    env_cfg: DictConfig, actor, path: Path, max_steps: int, seed: int, every: int = 2, fps: int = 25
+) -> Path:
+    """Run one deterministic episode (mean action, clipped to the bounds) and save it as a GIF
+    (every ``every``-th frame)."""
+    env = _render_env(env_cfg)
+    low, high = env.action_space.low, env.action_space.high
+    obs, _ = env.reset(seed=seed)
+    frames = [env.render()]
+    device = next(actor.parameters()).device
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(max_steps):
+            td = TensorDict(
+                {"observation": torch.as_tensor(obs, dtype=torch.float32, device=device)}
+            )
+            action = np.clip(actor(td)["action"].cpu().numpy(), low, high)
+            obs, _, terminated, truncated, _ = env.step(action)
+            frames.append(env.render())
+            if terminated or truncated:
+                break
+    env.close()
+    imageio.mimsave(path, frames[::every], duration=1000 / fps, loop=0)
+    return path

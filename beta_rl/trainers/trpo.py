@@ -31,7 +31,14 @@ from beta_rl.envs import make_env, max_episode_steps
 from beta_rl.models import RunningNorm, mlp
 from beta_rl.objectives.trpo import TRPOLoss
 from beta_rl.policies import make_actor
-from beta_rl.trainers.common import Progress, episode_metrics, evaluate, policy_metrics
+from beta_rl.trainers.common import (
+    Progress,
+    check_rendering,
+    episode_metrics,
+    evaluate,
+    policy_metrics,
+    record_video,
+)
 
 __all__ = ["build", "train"]
 
@@ -65,6 +72,8 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     n_envs = workers * per_worker
     steps = math.ceil(int(algo.frames_per_batch) / n_envs)  # time steps per env and batch
     frames_per_batch = steps * n_envs
+    if cfg.eval.video:
+        check_rendering(cfg.env)
     probe = make_env(cfg.env, num_envs=1, seed=seed)
     obs_dim = probe.observation_spec["observation"].shape[-1]
     actor, critic, norm = build(cfg, obs_dim, probe.action_spec_unbatched)
@@ -184,6 +193,8 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
         progress.close()
         collector.shutdown()
         eval_env.close()
+    if cfg.eval.video:
+        record_video(cfg.env, actor, Path(run_dir) / "eval.gif", horizon, seed + 20_000)
     return {"final_return": last_eval, "frames": frames}
 
 
