@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import warnings
 from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
@@ -72,14 +71,14 @@ def find_runs(sweep_dir: str | Path) -> dict[str, dict[str, list[Path]]]:
     """Finished runs under ``sweep_dir`` as ``{env: {group label: [run dirs]}}``.
 
     A run is finished when it has written ``learning_curve.png`` (the last thing a run does);
-    others are skipped with a warning. The label is the run's overrides minus ``seed``, ``env`` and
-    every override all runs share.
+    others are skipped with a line on stderr. The label is the run's overrides minus ``seed``,
+    ``env`` and every override all runs share.
     """
     runs = []
     for overrides_file in sorted(Path(sweep_dir).glob("**/.hydra/overrides.yaml")):
         run = overrides_file.parent.parent
         if not (run / "learning_curve.png").exists():
-            warnings.warn(f"skipping unfinished run {run}", stacklevel=2)
+            print(f"beta-rl-report: skipping unfinished run {run}", file=sys.stderr)
             continue
         overrides = dict(o.split("=", 1) for o in OmegaConf.load(overrides_file))
         env = OmegaConf.load(run / ".hydra" / "config.yaml").env.name

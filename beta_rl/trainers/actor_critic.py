@@ -24,9 +24,9 @@ from torchrl.modules import ValueOperator
 from beta_rl.envs import make_env, max_episode_steps, observation_samples
 from beta_rl.models import RBFFeatures, linear_readout
 from beta_rl.objectives import ActorCriticLoss
-from beta_rl.policies import make_actor
 from beta_rl.trainers.common import (
     Progress,
+    actor_from_config,
     check_rendering,
     episode_metrics,
     evaluate,
@@ -47,12 +47,10 @@ def build(cfg: DictConfig, action_spec, obs_samples: torch.Tensor):
         seed=int(cfg.seed),
     )
     action_dim = action_spec.shape[-1]
-    actor = make_actor(
+    actor = actor_from_config(
+        cfg.dist,
         nn.Sequential(features, linear_readout(features.out_features, 2 * action_dim)),
         action_spec,
-        cfg.dist.name,
-        clip=cfg.dist.get("clip", "env"),
-        sigma=cfg.dist.get("sigma", "softplus"),
     )
     critic = ValueOperator(
         nn.Sequential(copy.deepcopy(features), linear_readout(features.out_features, 1)),

@@ -16,10 +16,11 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from beta_rl.errors import ConfigError
-from beta_rl.policies import param_keys
+from beta_rl.policies import make_actor, param_keys
 
 __all__ = [
     "Progress",
+    "actor_from_config",
     "check_rendering",
     "episode_metrics",
     "evaluate",
@@ -56,6 +57,17 @@ class Progress:
 
     def close(self) -> None:
         self._bar.close()
+
+
+def actor_from_config(dist_cfg: DictConfig, network: torch.nn.Module, action_spec):
+    """:func:`~beta_rl.policies.make_actor` with the options of a ``dist`` config group."""
+    return make_actor(
+        network,
+        action_spec,
+        dist_cfg.name,
+        clip=dist_cfg.get("clip", "env"),
+        sigma=dist_cfg.get("sigma", "softplus"),
+    )
 
 
 def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:

@@ -30,9 +30,9 @@ from beta_rl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_
 from beta_rl.envs import make_env, max_episode_steps
 from beta_rl.models import RunningNorm, mlp
 from beta_rl.objectives.trpo import TRPOLoss
-from beta_rl.policies import make_actor
 from beta_rl.trainers.common import (
     Progress,
+    actor_from_config,
     check_rendering,
     episode_metrics,
     evaluate,
@@ -48,12 +48,10 @@ def build(cfg: DictConfig, obs_dim: int, action_spec):
     hidden = list(cfg.algo.hidden)
     norm = RunningNorm(obs_dim)
     action_dim = action_spec.shape[-1]
-    actor = make_actor(
+    actor = actor_from_config(
+        cfg.dist,
         nn.Sequential(norm, mlp(obs_dim, 2 * action_dim, hidden, out_scale=0.01)),
         action_spec,
-        cfg.dist.name,
-        clip=cfg.dist.get("clip", "env"),
-        sigma=cfg.dist.get("sigma", "softplus"),
     )
     critic = ValueOperator(nn.Sequential(norm, mlp(obs_dim, 1, hidden)), in_keys=["observation"])
     return actor, critic, norm
