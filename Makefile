@@ -30,10 +30,10 @@ run: install
 	$(BIN)/beta-rl $(ARGS)
 
 test: install-dev
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto
 
 test-all: install-dev
-	$(BIN)/python -m pytest -q -m "slow or not slow"
+	$(BIN)/python -m pytest -q -n auto -m "slow or not slow"
 
 lint: install-dev
 	$(BIN)/ruff check .

@@ -3,8 +3,9 @@
 Runs, one after the other in this process's machine: the raw single-process step rate of the task
 with random actions; sb3-contrib TRPO (one env, ``n_steps`` = frames per batch); beta-rl TRPO
 (its collector workers). Same frames per batch, 64-64 tanh networks, critic epochs and minibatch,
-γ, λ, max KL, CG and line-search settings, and the same number of frames. Each rate is frames
-divided by the wall time of the whole training call (start-up included).
+γ, λ, max KL, CG and line-search settings, and the same number of frames; beta-rl runs in a child
+process, as a user would run it. Rates: frames over the wall time of the whole run (start-up, the final evaluation and
+process exit included for beta-rl), and frames over the time of beta-rl's training iterations.
 
     python benchmarks/trpo_throughput.py --env inverted_double_pendulum --frames 60000
     python benchmarks/trpo_throughput.py --env humanoid --frames 100000
@@ -17,12 +18,16 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import torch
 
+ROOT = Path(__file__).resolve().parents[1]
 ENVS = {
     "inverted_pendulum": ("InvertedPendulum-v5", 5000),
     "inverted_double_pendulum": ("InvertedDoublePendulum-v5", 15000),
@@ -68,32 +73,34 @@ def sb3_rate(env_id: str, frames: int, frames_per_batch: int) -> float:
     return model.num_timesteps / (time.perf_counter() - start)
 
 
-def beta_rl_rate(env: str, frames: int, dist: str, workers: str) -> float:
-    from hydra import compose, initialize_config_module
+def beta_rl_rate(env: str, frames: int, dist: str, workers: str) -> tuple[float, float]:
+    """Run ``beta-rl`` in a fresh process (as a user would) and read its metrics."""
+    from beta_rl.loggers import read_metrics
 
-    from beta_rl.train import train
-
-    overrides = [
-        "algo=trpo",
-        f"env={env}",
-        f"dist={dist}",
-        f"total_frames={frames}",
-        "logger=none",
-        f"algo.num_workers={workers}",
-        f"eval.interval_frames={10 * frames}",  # evaluate only at the end (not timed below)
-        "eval.episodes=1",
-    ]
-    with initialize_config_module("beta_rl.conf", version_base=None):
-        cfg = compose("config", overrides=overrides)
     with tempfile.TemporaryDirectory() as run_dir:
-        summary = train(cfg, run_dir)
-        from beta_rl.loggers import read_metrics
-
+        start = time.perf_counter()
+        subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "cli.py"),
+                "algo=trpo",
+                f"env={env}",
+                f"dist={dist}",
+                f"total_frames={frames}",
+                "logger=none",
+                f"algo.num_workers={workers}",
+                f"eval.interval_frames={10 * frames}",
+                "eval.episodes=1",
+                f"hydra.run.dir={run_dir}",
+            ],
+            check=True,
+            capture_output=True,
+        )
+        wall = time.perf_counter() - start
         series = read_metrics(run_dir)
-    # Wall time of the training iterations: the per-iteration collect + update times.
-    collect = sum(v for _, v in series["time/collect_s"])
-    update = sum(v for _, v in series["time/update_s"])
-    return summary["frames"] / summary["wall_time"], summary["frames"] / (collect + update)
+    done = series["train/frames"][-1][1]
+    loop = sum(v for _, v in series["time/collect_s"]) + sum(v for _, v in series["time/update_s"])
+    return done / wall, done / loop
 
 
 def main() -> None:
@@ -105,7 +112,9 @@ def main() -> None:
     args = parser.parse_args()
     env_id, fpb = ENVS[args.env]
     frames = args.frames or 4 * fpb
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    )
     print(f"task {env_id}, {frames} frames, {fpb} frames per batch, dist={args.dist}")
     raw = raw_rate(env_id)
     print(f"raw gymnasium step rate (1 process, random actions): {raw:,.0f} steps/s")
@@ -113,10 +122,12 @@ def main() -> None:
     print(f"sb3-contrib TRPO: {sb3:,.0f} steps/s (overhead {raw / sb3:.1f}x the raw rate)")
     ours_total, ours_loop = beta_rl_rate(args.env, frames, args.dist, args.workers)
     print(
-        f"beta-rl TRPO: {ours_total:,.0f} steps/s with start-up, {ours_loop:,.0f} steps/s in the "
-        f"training loop"
+        f"beta-rl TRPO: {ours_total:,.0f} steps/s for the whole run, {ours_loop:,.0f} steps/s in "
+        f"the training loop"
     )
-    print(f"ratio beta-rl / sb3-contrib: {ours_total / sb3:.2f}x (loop only: {ours_loop / sb3:.2f}x)")
+    print(
+        f"ratio beta-rl / sb3-contrib: {ours_total / sb3:.2f}x (loop only: {ours_loop / sb3:.2f}x)"
+    )
 
 
 if __name__ == "__main__":

@@ -10,9 +10,11 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_module
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)
+torch.set_num_threads(1)  # tiny models; pytest-xdist runs one worker per core
 os.environ.setdefault("WANDB_MODE", "offline")
 
 ROOT = Path(__file__).resolve().parents[1]
