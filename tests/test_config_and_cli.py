@@ -66,7 +66,11 @@ def test_float_budgets_with_integral_values_are_accepted():
             ["dist=nope"],
             "dist=nope is not an option; allowed: beta, gaussian, tanh_normal, truncated_normal",
         ),
-        (["-m", "env=pendulum,moon"], "env=moon is not an option; allowed: mountaincar, pendulum"),
+        (
+            ["-m", "env=pendulum,moon"],
+            "env=moon is not an option; allowed: ant, halfcheetah, hopper, humanoid, "
+            "inverted_double_pendulum, inverted_pendulum, mountaincar, pendulum, walker2d",
+        ),
         (["total_frames=-1"], "total_frames=-1: must be an integer >= 1"),
         (["seed=abc"], "seed=abc: must be an integer >= 0"),
         (

@@ -61,4 +61,4 @@ def test_non_editable_install_finds_its_configs(tmp_path):
         text=True,
         env=env,
     )
-    assert bad.returncode == 2 and "allowed: mountaincar, pendulum" in bad.stderr
+    assert bad.returncode == 2 and "env=nope is not an option; allowed: ant," in bad.stderr
