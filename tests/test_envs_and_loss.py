@@ -103,3 +103,31 @@ def test_gradients_reach_only_their_own_networks():
     (out["loss_objective"] + out["loss_entropy"]).backward()
     assert all(p.grad is None or (p.grad == 0).all() for p in critic.parameters())
     assert any(p.grad is not None and (p.grad != 0).any() for p in actor.parameters())
+
+
+def test_observation_samples_of_an_unbounded_space_come_from_a_rollout():
+    env = make_env(OmegaConf.create({"name": "ip", "id": "InvertedPendulum-v5"}), num_envs=4, seed=0)
+    x = observation_samples(env, 400, seed=0)
+    assert x.shape == (400, 4) and x.dtype == torch.float32
+    assert x.std(0).min() > 0  # real, varied states, not samples of an infinite box
+
+
+@pytest.mark.parametrize("env_id, horizon", [("Pendulum-v1", 200), ("InvertedPendulum-v5", 1000)])
+def test_evaluate_returns_the_mean_first_episode_return(env_id, horizon):
+    from torch import nn
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    from beta_rl.policies import make_actor
+    from beta_rl.trainers.common import evaluate
+
+    cfg = OmegaConf.create({"name": "x", "id": env_id})
+    env_a, env_b = make_env(cfg, num_envs=3, seed=5), make_env(cfg, num_envs=3, seed=5)
+    torch.manual_seed(0)
+    obs_dim = env_a.observation_spec["observation"].shape[-1]
+    actor = make_actor(nn.Linear(obs_dim, 2), env_a.action_spec_unbatched, "beta")
+    got = evaluate(env_a, actor, horizon)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env_b.rollout(horizon, actor, break_when_any_done=False)
+    reward, done = td["next", "reward"].squeeze(-1), td["next", "done"].squeeze(-1).int()
+    first = (done.cumsum(-1) - done) == 0  # steps up to and including the first done
+    assert got == pytest.approx((reward * first).sum(-1).mean().item(), rel=1e-5)

@@ -92,13 +92,23 @@ def policy_metrics(batch: TensorDictBase, dist: str) -> dict[str, float]:
 @torch.no_grad()
 def evaluate(env: EnvBase, actor, max_steps: int) -> float:
     """Mean return of the first episode of every copy in ``env`` under the deterministic policy
-    (``deterministic_sample``: the mean action), each run for at most ``max_steps`` steps."""
+    (``deterministic_sample``: the mean action). Stops as soon as every copy has finished one
+    episode, or after ``max_steps`` steps."""
+    td = env.reset()
+    n = env.batch_size.numel()
+    returns = torch.zeros(n)
+    finished = torch.zeros(n, dtype=torch.bool)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.rollout(max_steps, actor, break_when_any_done=False, auto_cast_to_device=True)
-    reward = td["next", "reward"].squeeze(-1)
-    done = td["next", "done"].squeeze(-1).int()
-    first_episode = (done.cumsum(-1) - done) == 0
-    return (reward * first_episode).sum(-1).mean().item()
+        for _ in range(max_steps):
+            td = actor(td.to(next(actor.parameters()).device)).to(env.device)
+            td, td_next = env.step_and_maybe_reset(td)
+            reward = td["next", "reward"].reshape(n).cpu()
+            returns += torch.where(finished, torch.zeros_like(reward), reward)
+            finished |= td["next", "done"].reshape(n).cpu()
+            if finished.all():
+                break
+            td = td_next
+    return returns.mean().item()
 
 
 def _render_env(env_cfg: DictConfig) -> gym.Env:

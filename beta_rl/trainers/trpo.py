@@ -200,6 +200,8 @@ def fit_critic(
     loss: TRPOLoss, optim: torch.optim.Optimizer, batch, epochs: int, minibatch: int
 ) -> float:
     """Adam minibatch epochs on (V(s) − V^target)²; returns the last epoch's mean loss."""
+    # Index only what the critic loss reads: a TensorDict indexes every key it holds.
+    batch = batch.select(*loss.critic_network.in_keys, loss.tensor_keys.value_target)
     n = batch.numel()
     last = 0.0
     for _ in range(epochs):
