@@ -158,9 +158,6 @@ class ScaledBeta(D.Distribution):
         """Differential entropy: the Beta's entropy plus log(high − low), summed over dimensions."""
         return (self.base.entropy() + torch.log(self.scale)).sum(-1)
 
-    def cdf(self, value: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError("ScaledBeta.cdf is not implemented (torch's Beta has no cdf)")
-
 
 class BoundedNormal(D.Distribution):
     """Independent Gaussians (Eq. 3.1) for a bounded action space, clipped as in §3.2.

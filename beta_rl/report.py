@@ -72,7 +72,7 @@ def find_runs(sweep_dir: str | Path) -> dict[str, dict[str, list[Path]]]:
 
     A run is finished when it has written ``learning_curve.png`` (the last thing a run does);
     others are skipped with a line on stderr. The label is the run's overrides minus ``seed``,
-    ``env`` and every override all runs share.
+    ``env`` and every override all runs of that env share.
     """
     runs = []
     for overrides_file in sorted(Path(sweep_dir).glob("**/.hydra/overrides.yaml")):
@@ -83,18 +83,22 @@ def find_runs(sweep_dir: str | Path) -> dict[str, dict[str, list[Path]]]:
         overrides = dict(o.split("=", 1) for o in OmegaConf.load(overrides_file))
         env = OmegaConf.load(run / ".hydra" / "config.yaml").env.name
         runs.append((run, env, overrides))
-    if not runs:
-        return {}
-    shared = set.intersection(*(set(o.items()) for _, _, o in runs))
-    groups: dict[str, dict[str, list[Path]]] = defaultdict(lambda: defaultdict(list))
+    by_env: dict[str, list[tuple[Path, dict[str, str]]]] = defaultdict(list)
     for run, env, overrides in runs:
-        label = " ".join(
-            f"{k}={v}"
-            for k, v in overrides.items()
-            if k not in ("seed", "env") and (k, v) not in shared
-        )
-        groups[env][label or "runs"].append(run)
-    return {env: dict(g) for env, g in groups.items()}
+        by_env[env].append((run, overrides))
+    groups: dict[str, dict[str, list[Path]]] = {}
+    for env, env_runs in by_env.items():
+        shared = set.intersection(*(set(o.items()) for _, o in env_runs))
+        groups[env] = defaultdict(list)
+        for run, overrides in env_runs:
+            label = " ".join(
+                f"{k}={v}"
+                for k, v in overrides.items()
+                if k not in ("seed", "env") and (k, v) not in shared
+            )
+            groups[env][label or "runs"].append(run)
+        groups[env] = dict(groups[env])
+    return groups
 
 
 def report(sweep_dir: str | Path, metric: str = "eval/return") -> tuple[Path, Path]:

@@ -252,7 +252,7 @@ class TRPOLoss(LossModule):
             estimator = TD0Estimator
             hyperparams.pop("lmbda", None)
         else:
-            raise NotImplementedError(f"value estimator {value_type} is not supported by TRPO")
+            raise ValueError(f"value estimator {value_type}: TRPOLoss supports GAE and TD0")
         self._value_estimator = estimator(value_network=self.critic_network, **hyperparams)
         self._forward_value_estimator_keys()
         return self
