@@ -56,7 +56,9 @@ def test_bad_values_raise_one_line_errors(override, message):
 
 
 def test_float_budgets_with_integral_values_are_accepted():
-    validate(compose_config("total_frames=1e5"))
+    validate(compose_config("total_frames=1e5"))  # 100000.0 is a whole number: accepted
+    with pytest.raises(ConfigError, match=r"total_frames=1000.5: must be an integer >= 1"):
+        validate(compose_config("total_frames=1000.5"))
 
 
 @pytest.mark.parametrize(
