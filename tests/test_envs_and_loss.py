@@ -106,7 +106,9 @@ def test_gradients_reach_only_their_own_networks():
 
 
 def test_observation_samples_of_an_unbounded_space_come_from_a_rollout():
-    env = make_env(OmegaConf.create({"name": "ip", "id": "InvertedPendulum-v5"}), num_envs=4, seed=0)
+    env = make_env(
+        OmegaConf.create({"name": "ip", "id": "InvertedPendulum-v5"}), num_envs=4, seed=0
+    )
     x = observation_samples(env, 400, seed=0)
     assert x.shape == (400, 4) and x.dtype == torch.float32
     assert x.std(0).min() > 0  # real, varied states, not samples of an infinite box
