@@ -18,7 +18,6 @@ from functools import partial
 import gymnasium as gym
 import torch
 from omegaconf import DictConfig
-from tensordict import TensorDictBase
 from torchrl.data import Bounded, TensorSpec
 from torchrl.envs import (
     DoubleToFloat,
@@ -62,11 +61,6 @@ class ClipAction(Transform):
         if torch.isnan(action).any():
             raise ValueError("the policy produced a NaN action; allowed: finite actions")
         return torch.maximum(torch.minimum(action, self.high), self.low)
-
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        return tensordict_reset
 
 
 def max_episode_steps(cfg: DictConfig) -> int:

@@ -89,7 +89,7 @@ def line_search(
     max_backtracks: int = 10,
     accept_ratio: float = 0.1,
     kl_tolerance: float = 1.5,
-) -> tuple[torch.Tensor, int, bool]:
+) -> tuple[torch.Tensor, int, bool, float]:
     """Backtracking line search along ``fullstep`` (modular_rl's ``linesearch`` plus a KL check).
 
     ``evaluate(θ)`` returns ``(surrogate improvement over θ_old, mean KL(π_old‖π_θ))``. The step
@@ -98,8 +98,9 @@ def line_search(
     ``kl_tolerance · max_kl``.
 
     Returns:
-        ``(θ, steps, accepted)``: the accepted parameters (``theta`` itself when none was
-        accepted), the number of step sizes tried, and whether one was accepted.
+        ``(θ, steps, accepted, improvement)``: the accepted parameters (``theta`` itself when none
+        was accepted), the number of step sizes tried, whether one was accepted, and its surrogate
+        improvement (0 when none was).
     """
     for k in range(max_backtracks):
         frac = 0.5**k
@@ -112,8 +113,8 @@ def line_search(
             and improve / expected > accept_ratio
             and kl <= kl_tolerance * max_kl
         ):
-            return candidate, k + 1, True
-    return theta, max_backtracks, False
+            return candidate, k + 1, True, improve
+    return theta, max_backtracks, False, 0.0
 
 
 @dataclass
@@ -127,9 +128,6 @@ class PolicyStepInfo:
     accepted: bool
     cg_residual: float
     entropy: float
-
-    def to_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in self.__dict__.items()}
 
 
 def mean_kl(old: D.Distribution, new: D.Distribution, actions: torch.Tensor) -> torch.Tensor:
@@ -361,7 +359,7 @@ class TRPOLoss(LossModule):
             new_surrogate, new_dist = self._surrogate(tensordict)
             return new_surrogate.item() - base, mean_kl(fixed, new_dist, actions).item()
 
-        new_theta, steps, accepted = line_search(
+        new_theta, steps, accepted, improvement = line_search(
             evaluate,
             theta,
             fullstep,
@@ -372,7 +370,6 @@ class TRPOLoss(LossModule):
         )
         with torch.no_grad():
             vector_to_parameters(new_theta, params)
-            improvement, _ = evaluate(new_theta)
             kl = mean_kl(old_stored, self._dist(tensordict), actions).item()
         return PolicyStepInfo(kl, improvement, expected_improve, steps, accepted, residual, entropy)
 

@@ -98,9 +98,10 @@ def evaluate(env: EnvBase, actor, max_steps: int) -> float:
     n = env.batch_size.numel()
     returns = torch.zeros(n)
     finished = torch.zeros(n, dtype=torch.bool)
+    device = next(actor.parameters()).device
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(max_steps):
-            td = actor(td.to(next(actor.parameters()).device)).to(env.device)
+            td = actor(td.to(device)).to(env.device)
             td, td_next = env.step_and_maybe_reset(td)
             reward = td["next", "reward"].reshape(n).cpu()
             returns += torch.where(finished, torch.zeros_like(reward), reward)
