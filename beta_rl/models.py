@@ -8,7 +8,7 @@ import torch
 from torch import nn
 from torchrl.modules import MLP
 
-__all__ = ["RBFFeatures", "RunningNorm", "linear_readout", "mlp"]
+__all__ = ["ActionValueMLP", "RBFFeatures", "RunningNorm", "linear_readout", "mlp"]
 
 
 class RBFFeatures(nn.Module):
@@ -139,3 +139,28 @@ def mlp(in_features: int, out_features: int, hidden: list[int], out_scale: float
         last.weight.mul_(out_scale)
         last.bias.zero_()
     return net
+
+
+class ActionValueMLP(nn.Module):
+    """A(s, a): an MLP of the normalized observation and the action rescaled to [−1, 1].
+
+    ACER's advantage stream of the stochastic dueling network (Wang et al. 2016, §3.3). The
+    action is rescaled with the action bounds (centre c, half-range h: (a − c)/h), so that every
+    task feeds the network inputs of the same scale; leading batch dimensions are free.
+
+    Args:
+        norm: the observation preprocessing (shared with the policy and V).
+        net: maps ``obs_dim + action_dim`` inputs to 1 output.
+        low, high: the action bounds, shape ``[action_dim]``.
+    """
+
+    def __init__(self, norm: nn.Module, net: nn.Module, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.norm = norm
+        self.net = net
+        self.register_buffer("center", ((high + low) / 2).clone())
+        self.register_buffer("half_range", ((high - low) / 2).clone())
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        a = (action - self.center) / self.half_range
+        return self.net(torch.cat([self.norm(obs), a], dim=-1))

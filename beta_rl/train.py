@@ -19,7 +19,7 @@ from beta_rl.policies import DISTS
 
 __all__ = ["resolve_device", "train", "validate"]
 
-ALGOS = ("ac", "trpo")
+ALGOS = ("ac", "trpo", "acer")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
 
@@ -30,6 +30,10 @@ def _trainer(name: str) -> Callable[..., dict[str, float]]:
         return trainer
     if name == "trpo":
         from beta_rl.trainers.trpo import train as trainer
+
+        return trainer
+    if name == "acer":
+        from beta_rl.trainers.acer import train as trainer
 
         return trainer
     raise ConfigError(f"algo.name={name}; allowed: {', '.join(ALGOS)}")
@@ -96,21 +100,33 @@ def validate(cfg: DictConfig) -> None:
             isinstance(b, bool) or not isinstance(b, (int, float)) or b <= 0 for b in bandwidths
         ):
             raise ConfigError(f"algo.rbf.bandwidths={list(bandwidths)}: must be positive numbers")
-    if algo == "trpo":
+    if algo in ("trpo", "acer"):
         workers = _get(cfg, "algo.num_workers")
         if workers != "auto":
             _integer(cfg, "algo.num_workers", 1)
-        for key in ("envs_per_worker", "frames_per_batch", "cg_iters", "max_backtracks"):
+        _integer(cfg, "algo.envs_per_worker", 1)
+        _number(cfg, "algo.gamma", 0.0, 1.0)
+        _number(cfg, "algo.lmbda", 0.0, 1.0, open_low=False)
+        _number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
+        _integer(cfg, "checkpoint.every_iterations", 1)
+    if algo == "acer":
+        _number(cfg, "replay_ratio", 0.0, open_low=False)
+        for key in ("segment_length", "segments_per_update", "buffer_frames", "sdn_samples"):
+            _integer(cfg, f"algo.{key}", 1)
+        _integer(cfg, "algo.replay_start_frames", 0)
+        for key in ("lr", "truncation", "delta", "max_grad_norm"):
+            _number(cfg, f"algo.{key}", 0.0)
+        _number(cfg, "algo.average_decay", 0.0, 1.0, open_low=False)
+        if not isinstance(_get(cfg, "algo.use_opc"), bool):
+            raise ConfigError(f"algo.use_opc={cfg.algo.use_opc}: must be true or false")
+    if algo == "trpo":
+        for key in ("frames_per_batch", "cg_iters", "max_backtracks"):
             _integer(cfg, f"algo.{key}", 1)
         for key in ("critic_epochs", "critic_minibatch"):
             _integer(cfg, f"algo.{key}", 1)
         for key in ("max_kl", "critic_lr", "cg_damping"):
             _number(cfg, f"algo.{key}", 0.0)
-        _number(cfg, "algo.gamma", 0.0, 1.0)
-        _number(cfg, "algo.lmbda", 0.0, 1.0, open_low=False)
         _number(cfg, "algo.accept_ratio", 0.0, open_low=False)
-        _number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
-        _integer(cfg, "checkpoint.every_iterations", 1)
     resume = cfg.get("resume")
     if resume is not None and not Path(str(resume)).is_file():
         raise ConfigError(f"resume={resume}: no such checkpoint file")

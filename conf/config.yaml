@@ -1,6 +1,6 @@
 # beta-rl's root config. Every option group has its own folder; `beta-rl GROUP=OPTION` picks one.
 defaults:
-  - algo: ac          # ac (thesis §4.1) | trpo (§4.2)
+  - algo: ac          # ac (thesis §4.1) | trpo (§4.2, on-policy) | acer (§4.2, off-policy)
   - dist: beta        # beta | gaussian | tanh_normal | truncated_normal
   - env: pendulum     # pendulum | mountaincar | inverted_pendulum | inverted_double_pendulum |
                       # humanoid | hopper | halfcheetah | walker2d | ant
@@ -10,8 +10,10 @@ defaults:
 seed: 0                            # seeds torch, numpy, the environments and the RBF features
 total_frames: ${env.total_frames}  # environment steps to train for (the env's default budget)
 device: auto                       # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N
-log_interval_frames: 2000          # log training metrics every this many frames (ac)
-resume: null                       # path of a checkpoint to continue from (trpo)
+log_interval_frames: 2000          # log training metrics every this many frames (ac, acer)
+resume: null                       # path of a checkpoint to continue from (trpo, acer)
+replay_ratio: 4                    # acer: Poisson mean of off-policy updates per on-policy one
+                                   # (0: on-policy ACER; the thesis: 8 on MuJoCo, 0.25/1/4 on ATV)
 
 checkpoint:
   every_iterations: 10  # write <run_dir>/checkpoints/last.pt every this many iterations and at the end

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import warnings
+from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
@@ -12,9 +14,11 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from tqdm import tqdm
 
+from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.policies import make_actor, param_keys
 
@@ -24,6 +28,8 @@ __all__ = [
     "check_rendering",
     "episode_metrics",
     "evaluate",
+    "make_collector",
+    "num_workers",
     "policy_metrics",
     "record_video",
 ]
@@ -68,6 +74,43 @@ def actor_from_config(dist_cfg: DictConfig, network: torch.nn.Module, action_spe
         clip=dist_cfg.get("clip", "env"),
         sigma=dist_cfg.get("sigma", "softplus"),
     )
+
+
+def num_workers(value: int | str) -> int:
+    """``algo.num_workers``: an integer, or ``auto`` for one collector process per CPU core."""
+    return max(1, os.cpu_count() or 1) if value == "auto" else int(value)
+
+
+def make_collector(
+    env_cfg: DictConfig,
+    policy,
+    *,
+    workers: int,
+    envs_per_worker: int,
+    frames_per_batch: int,
+    total_frames: int,
+    seed: int,
+):
+    """Collect with ``workers`` processes (TorchRL's ``MultiSyncCollector``), each stepping
+    ``envs_per_worker`` copies of the task as one vector env, so that the per-call cost of the
+    policy is shared by many environments; 1 worker: a plain ``Collector`` in this process.
+
+    Batches come as ``[workers, envs_per_worker, time]`` (``[envs_per_worker, time]`` for one
+    worker); worker w's copies are seeded from ``seed + 1000·(w + 1)``. Call
+    ``update_policy_weights_()`` after each update to push the weights to the workers.
+    """
+    factories = [
+        partial(make_env, env_cfg, envs_per_worker, seed + 1000 * (w + 1)) for w in range(workers)
+    ]
+    common = dict(
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        device="cpu",
+        storing_device="cpu",
+    )
+    if workers == 1:
+        return Collector(factories[0](), policy, auto_register_policy_transforms=False, **common)
+    return MultiSyncCollector(factories, policy, cat_results="stack", **common)
 
 
 def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:

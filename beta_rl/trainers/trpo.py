@@ -15,15 +15,12 @@ implementations (Tianshou, sb3-contrib) use.
 from __future__ import annotations
 
 import math
-import os
 import time
-from functools import partial
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
-from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.modules import ValueOperator
 
 from beta_rl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -36,6 +33,8 @@ from beta_rl.trainers.common import (
     check_rendering,
     episode_metrics,
     evaluate,
+    make_collector,
+    num_workers,
     policy_metrics,
     record_video,
 )
@@ -57,16 +56,11 @@ def build(cfg: DictConfig, obs_dim: int, action_spec):
     return actor, critic, norm
 
 
-def num_workers(cfg: DictConfig) -> int:
-    value = cfg.algo.num_workers
-    return max(1, os.cpu_count() or 1) if value == "auto" else int(value)
-
-
 def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
     """Train TRPO; returns the final evaluation return and the frame count."""
     algo = cfg.algo
     seed = int(cfg.seed)
-    workers, per_worker = num_workers(cfg), int(algo.envs_per_worker)
+    workers, per_worker = num_workers(algo.num_workers), int(algo.envs_per_worker)
     n_envs = workers * per_worker
     steps = math.ceil(int(algo.frames_per_batch) / n_envs)  # time steps per env and batch
     frames_per_batch = steps * n_envs
@@ -102,22 +96,15 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     if iterations == 0:
         return {"final_return": last_eval, "frames": frames}
 
-    factories = [
-        partial(make_env, cfg.env, per_worker, seed + 1000 * (w + 1) + iteration)
-        for w in range(workers)
-    ]
-    common = dict(
+    collector = make_collector(
+        cfg.env,
+        actor,
+        workers=workers,
+        envs_per_worker=per_worker,
         frames_per_batch=frames_per_batch,
         total_frames=iterations * frames_per_batch,
-        device="cpu",
-        storing_device="cpu",
+        seed=seed + iteration,
     )
-    if workers == 1:
-        collector = Collector(
-            factories[0](), actor, auto_register_policy_transforms=False, **common
-        )
-    else:
-        collector = MultiSyncCollector(factories, actor, cat_results="stack", **common)
     eval_env = make_env(cfg.env, num_envs=int(cfg.eval.episodes), seed=seed + 10_000)
     horizon = max_episode_steps(cfg.env)
     eval_every = max(1, int(cfg.eval.interval_frames) // frames_per_batch)

@@ -2,5 +2,6 @@
 name: gaussian
 clip: env        # §3.2 approach 1: the env gets clip(a), log π uses the unclipped a.
                  # action: approach 2: clip(a) is sent, stored and used in log π (more biased).
-sigma: softplus  # softplus: the network models σ² = h²·softplus(x) (§4), h = half the action range.
-                 # tanh: σ squashed into [1e-4, h] (the ACER setting of §4.2).
+# softplus: the network models σ² = h²·softplus(x) (§4), h = half the action range.
+# tanh: σ squashed into [1e-4, h] (the ACER setting of §4.2). Default: tanh under algo=acer.
+sigma: ${oc.select:algo.gaussian_sigma,softplus}

@@ -1,3 +1,5 @@
 # Extra baseline: TorchRL's TruncatedNormal (a Gaussian renormalized on the action bounds).
 name: truncated_normal
-sigma: softplus  # softplus: σ² = h²·softplus(x), h = half the action range | tanh: σ in [1e-4, h]
+# softplus: σ² = h²·softplus(x), h = half the action range | tanh: σ in [1e-4, h]. Default: tanh
+# under algo=acer, else softplus.
+sigma: ${oc.select:algo.gaussian_sigma,softplus}

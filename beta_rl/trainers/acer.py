@@ -1,0 +1,282 @@
+"""The ACER training loop (thesis §4.2, off-policy; Wang et al. 2016, Algorithm 3 for continuous
+actions): collect segments → store → one on-policy update → Poisson(r) off-policy updates from
+replay → observation statistics → push weights → log / evaluate / checkpoint.
+
+Collection runs ``algo.num_workers`` processes (TorchRL's ``MultiSyncCollector``), each stepping
+``algo.envs_per_worker`` copies of the task; every collected batch is one trajectory segment of
+``algo.segment_length`` steps per copy. The paper ran 4 asynchronous workers that each learned on
+their own segments (A3C-style); here the workers only act and the learner in the main process
+updates on the batch of all their segments, synchronously, then pushes the weights back (the
+batched equivalent that TorchRL's collectors support, as for SAC and A2C).
+
+The replay buffer (TorchRL ``ReplayBuffer`` over a ``LazyTensorStorage`` of segments) holds the
+behaviour policy's statistics and log-probs with each step, so importance ratios are computed
+from them. An off-policy update samples as many segments as the on-policy batch has. Checkpoints
+hold the model, the optimizer and the counters but not the replay buffer, which a resumed run
+refills before replaying again (``algo.replay_start_frames``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.modules import ValueOperator
+from torchrl.objectives import SoftUpdate
+
+from beta_rl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from beta_rl.envs import make_env, max_episode_steps
+from beta_rl.models import ActionValueMLP, RunningNorm, mlp
+from beta_rl.objectives.acer import ACERLoss
+from beta_rl.policies import action_bounds
+from beta_rl.trainers.common import (
+    Progress,
+    actor_from_config,
+    check_rendering,
+    episode_metrics,
+    evaluate,
+    make_collector,
+    num_workers,
+    policy_metrics,
+    record_video,
+)
+
+__all__ = ["build", "train"]
+
+#: Per-update diagnostics of ACERLoss that are averaged and logged.
+_LOSS_METRICS = (
+    "loss_critic",
+    "policy_objective",
+    "kl_average",
+    "entropy",
+    "rho",
+    "rho_truncated",
+    "trust_region_active",
+    "q_retrace",
+)
+
+
+@dataclass
+class _Window:
+    """Training statistics gathered between two log lines."""
+
+    t0: float = field(default_factory=time.perf_counter)
+    iterations: int = 0
+    updates: int = 0
+    replay_updates: int = 0
+    sums: dict[str, float] = field(default_factory=dict)
+    returns: list[float] = field(default_factory=list)
+    lengths: list[float] = field(default_factory=list)
+
+    def add(self, info: dict[str, float], replay: bool) -> None:
+        """Count one gradient update and its diagnostics."""
+        for k, v in info.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self.updates += 1
+        self.replay_updates += int(replay)
+
+
+def build(cfg: DictConfig, obs_dim: int, action_spec):
+    """Actor, V and A networks sharing one ``RunningNorm``; tanh MLPs of ``algo.hidden``."""
+    hidden = list(cfg.algo.hidden)
+    norm = RunningNorm(obs_dim)
+    action_dim = action_spec.shape[-1]
+    actor = actor_from_config(
+        cfg.dist,
+        nn.Sequential(norm, mlp(obs_dim, 2 * action_dim, hidden, out_scale=0.01)),
+        action_spec,
+    )
+    value = ValueOperator(nn.Sequential(norm, mlp(obs_dim, 1, hidden)), in_keys=["observation"])
+    low, high = action_bounds(action_spec, cfg.dist.name)
+    advantage = TensorDictModule(
+        ActionValueMLP(norm, mlp(obs_dim + action_dim, 1, hidden), low, high),
+        in_keys=["observation", "action"],
+        out_keys=["advantage"],
+    )
+    return actor, value, advantage, norm
+
+
+def _loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
+    algo = cfg.algo
+    return ACERLoss(
+        actor,
+        value,
+        advantage,
+        gamma=float(algo.gamma),
+        lmbda=float(algo.lmbda),
+        truncation=float(algo.truncation),
+        delta=float(algo.delta),
+        num_samples=int(algo.sdn_samples),
+        entropy_coeff=float(algo.entropy_coeff),
+        use_opc=bool(algo.use_opc),
+    )
+
+
+def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
+    """Train ACER; returns the final evaluation return and the frame count.
+
+    The learner runs with one intra-op thread (TorchRL's ``MultiSyncCollector`` already sets
+    that when the workers fill the cores; this covers a one-worker run): a one-segment update
+    through 64-unit layers gains nothing from a second thread, and with the other core busy a
+    second thread made it about 40× slower on the 2 cores here (514 ms against 11 ms)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train(cfg, device, logger, run_dir)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
+    algo = cfg.algo
+    seed = int(cfg.seed)
+    replay_ratio = float(cfg.replay_ratio)
+    workers, per_worker = num_workers(algo.num_workers), int(algo.envs_per_worker)
+    n_envs = workers * per_worker
+    seg_len = int(algo.segment_length)
+    frames_per_batch = n_envs * seg_len
+    per_update = min(int(algo.segments_per_update), n_envs)
+    if cfg.eval.video:
+        check_rendering(cfg.env)
+    probe = make_env(cfg.env, num_envs=1, seed=seed)
+    obs_dim = probe.observation_spec["observation"].shape[-1]
+    actor, value, advantage, norm = build(cfg, obs_dim, probe.action_spec_unbatched)
+    probe.close()
+    loss = _loss(cfg, actor, value, advantage).to(device)
+    average = SoftUpdate(loss, eps=float(algo.average_decay))
+    params = [
+        p
+        for name, p in loss.named_parameters()
+        if not name.startswith("target_") and p.requires_grad
+    ]
+    optim = torch.optim.Adam(params, lr=float(algo.lr))
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(max(n_envs, int(algo.buffer_frames) // seg_len), device=device),
+        batch_size=per_update,
+    )
+    frames, iteration, updates = 0, 0, 0
+    if cfg.get("resume"):
+        state = load_checkpoint(cfg.resume)
+        loss.load_state_dict(state["loss"])
+        optim.load_state_dict(state["optim"])
+        set_rng_state(state["rng"])
+        frames, iteration = int(state["frames"]), int(state["iteration"])
+        updates = int(state["updates"])
+    total = int(cfg.total_frames)
+    iterations = max(0, math.ceil((total - frames) / frames_per_batch))
+    last_eval = float("nan")
+    if iterations == 0:
+        return {"final_return": last_eval, "frames": frames}
+
+    collector = make_collector(
+        cfg.env,
+        actor,
+        workers=workers,
+        envs_per_worker=per_worker,
+        frames_per_batch=frames_per_batch,
+        total_frames=iterations * frames_per_batch,
+        seed=seed + iteration,
+    )
+    eval_env = make_env(cfg.env, num_envs=int(cfg.eval.episodes), seed=seed + 10_000)
+    horizon = max_episode_steps(cfg.env)
+    eval_every = max(1, int(cfg.eval.interval_frames) // frames_per_batch)
+    log_every = max(1, int(cfg.log_interval_frames) // frames_per_batch)
+    ckpt_every = int(cfg.checkpoint.every_iterations)
+    ckpt_path = Path(run_dir) / "checkpoints" / "last.pt"
+    replay_start = int(algo.replay_start_frames)
+    max_grad_norm = float(algo.max_grad_norm)
+    keys = loss.in_keys
+
+    def update(batch) -> dict[str, float]:
+        out = loss(batch)
+        optim.zero_grad(set_to_none=True)
+        (out["loss_objective"] + out["loss_critic"]).backward()
+        grad_norm = nn.utils.clip_grad_norm_(params, max_grad_norm)
+        optim.step()
+        average.step()
+        return {**{k: out[k].item() for k in _LOSS_METRICS}, "grad_norm": grad_norm.item()}
+
+    def checkpoint() -> None:
+        save_checkpoint(
+            ckpt_path,
+            {
+                "config": OmegaConf.to_container(cfg, resolve=True),
+                "loss": loss.state_dict(),
+                "optim": optim.state_dict(),
+                "rng": rng_state(),
+                "frames": frames,
+                "iteration": iteration,
+                "updates": updates,
+            },
+        )
+
+    progress = Progress(total)
+    progress.update(frames)
+    if frames == 0:
+        last_eval = evaluate(eval_env, actor, horizon)
+        logger.log({"eval/return": last_eval}, 0)
+    window = _Window()
+    t_collect = time.perf_counter()
+    try:
+        for batch in collector:
+            t_update = time.perf_counter()
+            batch = batch.reshape(-1, batch.shape[-1])  # [envs, time]: one segment per copy
+            iteration += 1
+            frames += batch.numel()
+            data = batch.select(*keys).to(device)
+            buffer.extend(data)
+            before = window.updates
+            for chunk in data.split(per_update, 0):  # each on-policy update, then its replays
+                window.add(update(chunk), replay=False)
+                if replay_ratio > 0 and len(buffer) * seg_len >= replay_start:
+                    for _ in range(int(torch.poisson(torch.tensor(replay_ratio)).item())):
+                        window.add(update(buffer.sample()), replay=True)
+            updates += window.updates - before
+            norm.update(data["observation"])
+            collector.update_policy_weights_()
+            now = time.perf_counter()
+            ep = episode_metrics(batch)
+            window.returns += ep["returns"].tolist()
+            window.lengths += ep["lengths"].tolist()
+            window.iterations += 1
+            progress.update(batch.numel())
+            if iteration % log_every == 0 or frames >= total:
+                n, elapsed = window.iterations, now - window.t0
+                metrics = {
+                    "train/frames": frames,
+                    "train/updates": updates,
+                    "time/steps_per_second": n * frames_per_batch / elapsed,
+                    "time/updates_per_second": window.updates / elapsed,
+                    "time/collect_s": t_update - t_collect,
+                    "time/update_s": now - t_update,
+                    "acer/replay_updates_per_batch": window.replay_updates / n,
+                    **{f"acer/{k}": v / window.updates for k, v in window.sums.items()},
+                    **policy_metrics(data, cfg.dist.name),
+                }
+                if window.returns:
+                    metrics["train/episode_return"] = sum(window.returns) / len(window.returns)
+                    metrics["train/episode_length"] = sum(window.lengths) / len(window.lengths)
+                    progress.set_return(metrics["train/episode_return"])
+                logger.log(metrics, frames)
+                window = _Window()
+            if iteration % eval_every == 0 or frames >= total:
+                last_eval = evaluate(eval_env, actor, horizon)
+                logger.log({"eval/return": last_eval}, frames)
+                progress.set_eval(last_eval)
+            if iteration % ckpt_every == 0 or frames >= total:
+                checkpoint()
+            t_collect = time.perf_counter()
+    finally:
+        progress.close()
+        collector.shutdown()
+        eval_env.close()
+    if cfg.eval.video:
+        record_video(cfg.env, actor, Path(run_dir) / "eval.gif", horizon, seed + 20_000)
+    return {"final_return": last_eval, "frames": frames}

@@ -1,0 +1,256 @@
+"""ACER's pieces against independent references, on small real policies and critics."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import ValueOperator
+from torchrl.objectives import SoftUpdate
+
+from beta_rl.distributions import ScaledBeta
+from beta_rl.models import ActionValueMLP, RunningNorm
+from beta_rl.objectives.acer import (
+    ACERLoss,
+    retrace_targets,
+    truncated_importance_weights,
+    trust_region_projection,
+)
+from beta_rl.policies import make_actor
+
+
+def reference_retrace(r, q, v, v_next, c, terminated, truncated, gamma):
+    """Q^ret of one segment, step by step from its definition (Munos et al. 2016; Wang et al.
+    2016, eq. 5): r_t + γ·(0 after a termination; V(s_{t+1}) after a truncation or at the
+    segment's end; else c_{t+1}·(Q^ret_{t+1} − Q(s_{t+1}, a_{t+1})) + V(s_{t+1}))."""
+    steps = len(r)
+    out = [0.0] * steps
+    for t in reversed(range(steps)):
+        if terminated[t]:
+            following = 0.0
+        elif truncated[t] or t == steps - 1:
+            following = v_next[t]
+        else:
+            following = c[t + 1] * (out[t + 1] - q[t + 1]) + v[t + 1]
+        out[t] = r[t] + gamma * following
+    return out
+
+
+def random_segments(batch: int, steps: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    r, q, v, v_next = (torch.randn(batch, steps, generator=g, dtype=torch.float64) for _ in "rqvn")
+    rho = torch.exp(torch.randn(batch, steps, generator=g, dtype=torch.float64))
+    ends = torch.rand(batch, steps, generator=g)
+    terminated = ends < 0.1
+    truncated = (ends >= 0.1) & (ends < 0.2)
+    return r, q, v, v_next, rho, terminated, truncated
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_retrace_matches_a_recursive_reference(seed):
+    r, q, v, v_next, rho, terminated, truncated = random_segments(6, 17, seed)
+    assert terminated.any() and truncated.any()  # ends in the middle of segments
+    dim, lmbda, gamma = 3, 0.9, 0.97
+    c = lmbda * rho.pow(1 / dim).clamp(max=1)
+    ours = retrace_targets(r, q, v, v_next, c, terminated, terminated | truncated, gamma=gamma)
+    for b in range(r.shape[0]):
+        ref = reference_retrace(
+            r[b].tolist(),
+            q[b].tolist(),
+            v[b].tolist(),
+            v_next[b].tolist(),
+            c[b].tolist(),
+            terminated[b].tolist(),
+            truncated[b].tolist(),
+            gamma,
+        )
+        torch.testing.assert_close(ours[b], torch.tensor(ref, dtype=torch.float64))
+
+
+def test_q_opc_is_the_same_recursion_with_unit_traces():
+    r, q, v, v_next, _, terminated, truncated = random_segments(4, 12, 7)
+    ones = torch.ones_like(r)
+    ours = retrace_targets(r, q, v, v_next, ones, terminated, terminated | truncated, gamma=0.99)
+    for b in range(r.shape[0]):
+        ref = reference_retrace(
+            *(x[b].tolist() for x in (r, q, v, v_next, ones, terminated, truncated)), 0.99
+        )
+        torch.testing.assert_close(ours[b], torch.tensor(ref, dtype=torch.float64))
+
+
+def test_retrace_with_exact_q_and_full_traces_is_the_discounted_return():
+    # With c = 1 and Q = V everywhere, Q^ret telescopes to the n-step return bootstrapped at the end.
+    steps, gamma = 5, 0.9
+    r = torch.arange(1.0, steps + 1).unsqueeze(0)
+    zeros = torch.zeros_like(r)
+    done = torch.zeros_like(r, dtype=torch.bool)
+    v_next = torch.full_like(r, 10.0)
+    q_ret = retrace_targets(r, zeros, zeros, v_next, torch.ones_like(r), done, done, gamma=gamma)
+    expected = sum(gamma**k * (k + 1) for k in range(steps)) + gamma**steps * 10.0
+    assert q_ret[0, 0].item() == pytest.approx(expected)
+
+
+def test_trust_region_projection():
+    g = torch.Generator().manual_seed(0)
+    grad = torch.randn(1000, 6, generator=g, dtype=torch.float64)
+    k = torch.randn(1000, 6, generator=g, dtype=torch.float64)
+    delta = 0.5
+    z = trust_region_projection(grad, k, delta)
+    assert ((k * z).sum(-1) <= delta + 1e-9).all()
+    inactive = (k * grad).sum(-1) <= delta
+    assert inactive.any() and (~inactive).any()
+    torch.testing.assert_close(z[inactive], grad[inactive])
+    # Where it is active the constraint is tight and z is the closest such point: z − g ∥ k.
+    torch.testing.assert_close((k * z).sum(-1)[~inactive], torch.full_like(z[~inactive, 0], delta))
+    diff = z - grad
+    cross = diff[:, :, None] * k[:, None, :] - diff[:, None, :] * k[:, :, None]
+    torch.testing.assert_close(cross, torch.zeros_like(cross), atol=1e-9, rtol=0)
+
+
+def test_bias_correction_vanishes_when_every_ratio_is_below_the_truncation():
+    rho = torch.tensor([0.1, 0.9, 2.0, 4.99, 5.0])
+    weight, correction = truncated_importance_weights(rho, rho, 5.0)
+    torch.testing.assert_close(weight, rho)
+    assert (correction == 0).all()
+    weight, correction = truncated_importance_weights(torch.tensor([8.0]), torch.tensor([8.0]), 5.0)
+    assert weight.item() == 5.0 and correction.item() == pytest.approx(1 - 5 / 8)
+
+
+def test_truncation_with_bias_correction_is_unbiased():
+    # E_μ[min(c, ρ)·f(a)] + E_π[[1 − c/ρ']₊·f(a')] = E_π[f(a)] (Wang et al. 2016, eq. 7).
+    torch.manual_seed(0)
+    low, high = torch.tensor([-1.0]), torch.tensor([2.0])
+    pi = ScaledBeta(torch.tensor([6.0]), torch.tensor([1.5]), low, high)
+    mu = ScaledBeta(torch.tensor([1.2]), torch.tensor([4.0]), low, high)
+    n, c = 400_000, 2.0
+
+    def f(a):
+        return torch.sin(3 * a).squeeze(-1) + a.squeeze(-1) ** 2
+
+    a = mu.sample((n,))
+    rho = (pi.log_prob(a) - mu.log_prob(a)).exp()
+    a_prime = pi.sample((n,))
+    rho_prime = (pi.log_prob(a_prime) - mu.log_prob(a_prime)).exp()
+    weight, _ = truncated_importance_weights(rho, rho, c)
+    _, correction = truncated_importance_weights(rho_prime, rho_prime, c)
+    assert (rho > c).float().mean() > 0.02  # the truncation is active
+    estimate = (weight * f(a)).mean() + (correction * f(a_prime)).mean()
+    truth = f(pi.sample((n,))).mean()
+    truncated_only = (weight * f(a)).mean()
+    assert estimate.item() == pytest.approx(truth.item(), abs=0.02)
+    assert abs(truncated_only.item() - truth.item()) > 0.1  # the correction matters here
+
+
+def tiny_loss(dist: str, num_samples: int = 5, seed: int = 0, **kwargs):
+    torch.manual_seed(seed)
+    obs_dim, act_dim = 3, 2
+    low, high = -torch.ones(act_dim), 2 * torch.ones(act_dim)
+    spec = Bounded(low=low, high=high, shape=(act_dim,))
+    norm = RunningNorm(obs_dim)
+    actor = make_actor(
+        nn.Sequential(norm, nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 2 * act_dim)),
+        spec,
+        dist,
+        sigma="tanh" if dist != "beta" else "softplus",
+    )
+    value = ValueOperator(
+        nn.Sequential(norm, nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 1)),
+        in_keys=["observation"],
+    )
+    net = nn.Sequential(nn.Linear(obs_dim + act_dim, 16), nn.Tanh(), nn.Linear(16, 1))
+    advantage = TensorDictModule(
+        ActionValueMLP(norm, net, low, high), ["observation", "action"], ["advantage"]
+    )
+    return ACERLoss(actor, value, advantage, num_samples=num_samples, **kwargs), actor
+
+
+def segments(actor, batch: int = 4, steps: int = 6, seed: int = 0) -> TensorDict:
+    """Synthetic trajectory segments acted by ``actor`` (its statistics stored as μ)."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(batch, steps, 3, generator=g)
+    with torch.no_grad():
+        td = actor(TensorDict({"observation": obs}, [batch, steps]))
+    ends = torch.rand(batch, steps, 1, generator=g)
+    td["next"] = TensorDict(
+        {
+            "observation": torch.randn(batch, steps, 3, generator=g),
+            "reward": torch.randn(batch, steps, 1, generator=g),
+            "terminated": ends < 0.1,
+            "done": ends < 0.2,
+        },
+        [batch, steps],
+    )
+    return td
+
+
+@pytest.mark.parametrize("dist", ["beta", "gaussian"])
+def test_sdn_baseline_has_zero_mean_advantage(dist):
+    loss, actor = tiny_loss(dist, num_samples=20_000)
+    td = segments(actor, batch=3, steps=1)
+    obs = td.select("observation")
+    with torch.no_grad():
+        dist_ = actor.get_dist(obs.copy())
+        actions = dist_.sample((20_000,))
+        q_tilde, value, _ = loss.dueling_q(obs, actions, dist_)
+        advantages = loss._advantage(obs, actions)
+    gap = (q_tilde - value).mean(0)
+    assert advantages.std(0).min() > 1e-3  # A(s, ·) varies over actions
+    assert gap.abs().max() < 0.05 * advantages.std(0).min() + 1e-4
+
+
+@pytest.mark.parametrize("dist", ["beta", "gaussian", "tanh_normal", "truncated_normal"])
+def test_loss_trains_actor_and_critic_and_ratios_use_stored_statistics(dist):
+    loss, actor = tiny_loss(dist)
+    td = segments(actor)
+    out = loss(td)
+    assert set(loss.out_keys) == set(out.keys())
+    assert out["rho"].item() == pytest.approx(1.0, abs=1e-4)  # behaviour = current policy
+    assert torch.isfinite(torch.stack([out[k] for k in loss.out_keys])).all()
+    # loss_objective reaches only the actor, loss_critic only V and A.
+    out["loss_objective"].backward(retain_graph=True)
+    actor_grads = [p.grad for p in loss.actor_network_params.values(True, True)]
+    assert any(g is not None and g.abs().sum() > 0 for g in actor_grads)
+    for params in (loss.value_network_params, loss.advantage_network_params):
+        assert all(p.grad is None for p in params.values(True, True) if p.requires_grad)
+    loss.zero_grad()
+    out["loss_critic"].backward()
+    assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
+    # Move the policy: the ratios now differ from 1 because μ is read from the stored data.
+    with torch.no_grad():
+        for p in loss.actor_network_params.values(True, True):
+            if p.requires_grad:
+                p.add_(0.3 * torch.randn_like(p))
+    assert abs(loss(td)["rho"].item() - 1.0) > 1e-3
+
+
+def test_average_policy_network_follows_with_soft_updates():
+    loss, actor = tiny_loss("beta")
+    average = SoftUpdate(loss, eps=0.995)
+    src = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    before = [
+        p.clone()
+        for p in loss.target_actor_network_params.values(True, True)
+        if p.is_floating_point()
+    ]
+    with torch.no_grad():
+        for p in src:
+            p.add_(1.0)
+    average.step()
+    after = [
+        p for p in loss.target_actor_network_params.values(True, True) if p.is_floating_point()
+    ]
+    moved = [(a - b) for a, b in zip(after, before, strict=True) if (a - b).abs().sum() > 0]
+    assert moved and all(torch.allclose(m, torch.full_like(m, 0.005), atol=1e-6) for m in moved)
+
+
+def test_loss_keys_can_be_renamed():
+    loss, actor = tiny_loss("beta")
+    td = segments(actor)
+    td.rename_key_("action_log_prob", "logp")
+    td["next"].rename_key_("reward", "r")
+    loss.set_keys(sample_log_prob="logp", reward="r")
+    assert "logp" in loss.in_keys and ("next", "r") in loss.in_keys
+    assert torch.isfinite(loss(td)["loss_critic"])
