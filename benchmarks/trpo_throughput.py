@@ -4,8 +4,11 @@ Runs, one after the other in this process's machine: the raw single-process step
 with random actions; sb3-contrib TRPO (one env, ``n_steps`` = frames per batch); beta-rl TRPO
 (its collector workers). Same frames per batch, 64-64 tanh networks, critic epochs and minibatch,
 γ, λ, max KL, CG and line-search settings, and the same number of frames; beta-rl runs in a child
-process, as a user would run it. Rates: frames over the wall time of the whole run (start-up, the final evaluation and
-process exit included for beta-rl), and frames over the time of beta-rl's training iterations.
+process, as a user would run it. sb3-contrib's rate is timed around ``learn`` (after its imports
+and the model's construction); beta-rl's three rates: over the whole process (Python's start-up,
+the imports, the workers' start, both evaluations and the exit), over the training job (the
+summary line's seconds: after the imports, the workers' start and evaluations included; the
+counterpart of sb3-contrib's figure), and over the training iterations alone.
 
     python benchmarks/trpo_throughput.py --env inverted_double_pendulum --frames 60000
     python benchmarks/trpo_throughput.py --env humanoid --frames 100000
@@ -73,13 +76,18 @@ def sb3_rate(env_id: str, frames: int, frames_per_batch: int) -> float:
     return model.num_timesteps / (time.perf_counter() - start)
 
 
-def beta_rl_rate(env: str, frames: int, dist: str, workers: str) -> tuple[float, float]:
-    """Run ``beta-rl`` in a fresh process (as a user would) and read its metrics."""
+def beta_rl_rate(env: str, frames: int, dist: str, workers: str) -> tuple[float, float, float]:
+    """Run ``beta-rl`` in a fresh process (as a user would) and read its metrics.
+
+    Returns frames/s over the process's wall time, over the training job's time (the summary
+    line's seconds: from the logger's creation, so after Python's start and the imports, to the
+    end of the last evaluation; the counterpart of timing sb3-contrib's ``learn``, which this
+    script does), and over the training iterations alone."""
     from beta_rl.loggers import read_metrics
 
     with tempfile.TemporaryDirectory() as run_dir:
         start = time.perf_counter()
-        subprocess.run(
+        result = subprocess.run(
             [
                 sys.executable,
                 str(ROOT / "cli.py"),
@@ -95,12 +103,15 @@ def beta_rl_rate(env: str, frames: int, dist: str, workers: str) -> tuple[float,
             ],
             check=True,
             capture_output=True,
+            text=True,
         )
         wall = time.perf_counter() - start
         series = read_metrics(run_dir)
+    summary = [line for line in result.stdout.splitlines() if line.startswith("beta-rl: done")]
+    job = float(summary[-1].split(" | ")[3].removesuffix(" s"))
     done = series["train/frames"][-1][1]
     loop = sum(v for _, v in series["time/collect_s"]) + sum(v for _, v in series["time/update_s"])
-    return done / wall, done / loop
+    return done / wall, done / job, done / loop
 
 
 def main() -> None:
@@ -120,13 +131,15 @@ def main() -> None:
     print(f"raw gymnasium step rate (1 process, random actions): {raw:,.0f} steps/s")
     sb3 = sb3_rate(env_id, frames, fpb)
     print(f"sb3-contrib TRPO: {sb3:,.0f} steps/s (overhead {raw / sb3:.1f}x the raw rate)")
-    ours_total, ours_loop = beta_rl_rate(args.env, frames, args.dist, args.workers)
+    ours_total, ours_job, ours_loop = beta_rl_rate(args.env, frames, args.dist, args.workers)
     print(
-        f"beta-rl TRPO: {ours_total:,.0f} steps/s for the whole run, {ours_loop:,.0f} steps/s in "
-        f"the training loop"
+        f"beta-rl TRPO: {ours_total:,.0f} steps/s for the whole process, {ours_job:,.0f} for the "
+        f"training job (after the imports, as sb3-contrib's learn), {ours_loop:,.0f} in the "
+        "training iterations"
     )
     print(
-        f"ratio beta-rl / sb3-contrib: {ours_total / sb3:.2f}x (loop only: {ours_loop / sb3:.2f}x)"
+        f"ratio beta-rl / sb3-contrib: process {ours_total / sb3:.2f}x, job {ours_job / sb3:.2f}x, "
+        f"iterations {ours_loop / sb3:.2f}x"
     )
 
 

@@ -151,12 +151,14 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
     probe.close()
     loss = _loss(cfg, actor, value, advantage).to(device)
     average = SoftUpdate(loss, eps=float(algo.average_decay))
-    params = [
+    actor_params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    critic_params = [
         p
-        for name, p in loss.named_parameters()
-        if not name.startswith("target_") and p.requires_grad
+        for params in (loss.value_network_params, loss.advantage_network_params)
+        for p in params.values(True, True)
+        if p.requires_grad
     ]
-    optim = torch.optim.Adam(params, lr=float(algo.lr))
+    optim = torch.optim.Adam(actor_params + critic_params, lr=float(algo.lr))
     buffer = ReplayBuffer(
         storage=LazyTensorStorage(max(n_envs, int(algo.buffer_frames) // seg_len), device=device),
         batch_size=per_update,
@@ -198,10 +200,17 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
         out = loss(batch)
         optim.zero_grad(set_to_none=True)
         (out["loss_objective"] + out["loss_critic"]).backward()
-        grad_norm = nn.utils.clip_grad_norm_(params, max_grad_norm)
+        # Clipped apart: the critic's gradient grows with the returns' scale and, clipped
+        # together, would shrink the policy's step with it.
+        actor_norm = nn.utils.clip_grad_norm_(actor_params, max_grad_norm)
+        critic_norm = nn.utils.clip_grad_norm_(critic_params, max_grad_norm)
         optim.step()
         average.step()
-        return {**{k: out[k].item() for k in _LOSS_METRICS}, "grad_norm": grad_norm.item()}
+        return {
+            **{k: out[k].item() for k in _LOSS_METRICS},
+            "grad_norm_actor": actor_norm.item(),
+            "grad_norm_critic": critic_norm.item(),
+        }
 
     def checkpoint() -> None:
         save_checkpoint(

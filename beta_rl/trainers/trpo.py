@@ -105,6 +105,10 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
         total_frames=iterations * frames_per_batch,
         seed=seed + iteration,
     )
+    # TorchRL's multi-process collector leaves this process one thread when the workers fill the
+    # cores. Giving the learner its threads back (the workers of a synchronous collector wait
+    # while it updates) was measured: Humanoid's training iterations fell from 1,361 to 705
+    # frames/s on the 2 cores here, the idle threads spinning against the workers. Keep one.
     eval_env = make_env(cfg.env, num_envs=int(cfg.eval.episodes), seed=seed + 10_000)
     horizon = max_episode_steps(cfg.env)
     eval_every = max(1, int(cfg.eval.interval_frames) // frames_per_batch)

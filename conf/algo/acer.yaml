@@ -16,6 +16,6 @@ sdn_samples: 5             # n, actions sampled for the stochastic dueling netwo
 average_decay: 0.995       # α of the average policy network φ_avg ← α φ_avg + (1 − α) φ (thesis)
 entropy_coeff: 0.001       # entropy bonus (thesis §4)
 use_opc: true              # Q^opc in the policy gradient (Wang et al.), else Q^ret
-max_grad_norm: 40          # gradient-norm clipping of each update (Wang et al.)
+max_grad_norm: 40          # gradient-norm clipping, policy and critic apart (Wang et al. clip)
 hidden: [64, 64]           # tanh MLPs of the policy, V and A (this project's choice, as TRPO)
 gaussian_sigma: tanh       # dist=gaussian/truncated_normal default: σ in [1e-4, h] (§4.2)
