@@ -244,6 +244,18 @@ def test_average_policy_network_follows_with_soft_updates():
     ]
     moved = [(a - b) for a, b in zip(after, before, strict=True) if (a - b).abs().sum() > 0]
     assert moved and all(torch.allclose(m, torch.full_like(m, 0.005), atol=1e-6) for m in moved)
+    # The running observation statistics are not averaged: the average policy reads the current.
+    norm = loss.actor_network.module[0].module[0][0]
+    norm.update(torch.randn(100, 3) * 4 + 2)
+    average.step()
+    loss.sync_average_buffers()
+    for key, target in loss.target_actor_network_params.items(True, True):
+        if not isinstance(target, torch.nn.Parameter):
+            torch.testing.assert_close(target, loss.actor_network_params[key])
+    assert any(
+        not isinstance(t, torch.nn.Parameter) and t.dim() and (t != 0).any() and (t != 1).any()
+        for t in loss.target_actor_network_params.values(True, True)
+    )
 
 
 def test_loss_keys_can_be_renamed():

@@ -98,3 +98,14 @@ def test_acer_resume_reaches_the_same_frame_count(tmp_path):
     assert first["frames"] == 80
     assert resumed["frames"] == full["frames"] == 160
     assert load_checkpoint(tmp_path / "resumed" / "checkpoints" / "last.pt")["updates"] > 0
+
+
+@pytest.mark.parametrize(
+    "env, dist",
+    [("mountaincar", "tanh_normal"), ("humanoid", "beta"), ("hopper", "truncated_normal")],
+)
+def test_acer_runs_on_other_tasks_and_dists(tmp_path, env, dist):
+    cfg = compose_config(*TINY, f"env={env}", f"dist={dist}", "logger=none")
+    summary = train(cfg, tmp_path)
+    assert summary["frames"] == 120
+    assert summary["final_return"] == summary["final_return"]  # evaluated, not NaN

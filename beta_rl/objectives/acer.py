@@ -159,7 +159,7 @@ class ACERLoss(LossModule):
 
     The average policy network is the loss's target actor (``target_actor_network_params``);
     update it with ``torchrl.objectives.SoftUpdate(loss, eps=0.995)`` after each step
-    (φ_avg ← α·φ_avg + (1 − α)·φ).
+    (φ_avg ← α·φ_avg + (1 − α)·φ), then :meth:`sync_average_buffers`.
 
     Args:
         actor_network: a ``ProbabilisticActor`` whose output keeps its distribution statistics.
@@ -263,6 +263,18 @@ class ACERLoss(LossModule):
             "trust_region_active",
             "q_retrace",
         ]
+
+    @torch.no_grad()
+    def sync_average_buffers(self) -> None:
+        """Give the average policy the current buffers (the running observation statistics).
+
+        ``SoftUpdate`` averages every tensor of the target, buffers included; the average policy
+        network is an average of the policy's *parameters* (Wang et al. 2016, §3.3) and must
+        read observations as the current policy does, so call this after each soft update."""
+        source = self.actor_network_params
+        for key, target in self.target_actor_network_params.items(True, True):
+            if not isinstance(target, torch.nn.Parameter):
+                target.copy_(source[key])
 
     # -- network calls ---------------------------------------------------------------------------
     # The networks hold the very Parameter objects of ``*_network_params`` (convert_to_functional

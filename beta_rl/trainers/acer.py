@@ -206,6 +206,7 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
         critic_norm = nn.utils.clip_grad_norm_(critic_params, max_grad_norm)
         optim.step()
         average.step()
+        loss.sync_average_buffers()
         return {
             **{k: out[k].item() for k in _LOSS_METRICS},
             "grad_norm_actor": actor_norm.item(),
