@@ -23,12 +23,12 @@ z_h = (high − μ)/σ:
   function estimator is unbiased for E[f(a)] for any integrable f, here f = r∘clip. The bias the
   thesis derives for g'_q is measured against the gradient of E_{a~N}[r̃(a)], where r̃ is the reward
   extended beyond the bounds (Figure 3.1's "over-estimation of rewards outside the boundary"): its
-  two tail integrals are :func:`boundary_bias`'s ``bias_thesis``, positive for a reward that peaks
-  inside the bounds (clipping pads the reward at the bound, pushing μ towards it).
+  two tail integrals are :func:`boundary_bias`'s ``bias_thesis``, positive in the example (μ near
+  the upper bound, r̃ falling beyond it: clipping pads the reward there and pushes μ towards it).
 * Approach 2 (Gaussian log-density of the clipped action) is biased against J for any σ:
-  bias = −r(high)·E[(X − z_h)⁺]/σ + r(low)·E[(z_l − X)⁺]/σ with X ~ N(0, 1), which is negative for
-  a non-negative reward peaked at the upper bound, and which changes when a constant is added to
-  the reward (the baseline no longer integrates to zero, as §3.2 remarks).
+  bias = −r(high)·E[(X − z_h)⁺]/σ + r(low)·E[(z_l − X)⁺]/σ with X ~ N(0, 1), negative in the
+  example (r ≥ 0, largest at the upper bound: it pulls μ back into the interior), and changed by
+  a constant added to the reward (the baseline no longer integrates to zero, as §3.2 remarks).
 * The censored likelihood (point masses Φ(z_l), 1 − Φ(z_h) at the bounds) is the exact law of the
   clipped action, so its score function estimator is unbiased (Fujita & Maeda, "Clipped Action
   Policy Gradient", ICML 2018).
@@ -38,6 +38,7 @@ z_h = (high − μ)/σ:
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -47,7 +48,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
-from scipy import integrate, special, stats
+from scipy import integrate, optimize, special, stats
 
 __all__ = [
     "BoundarySetup",
@@ -92,9 +93,9 @@ class BoundarySetup:
         r̃(a) = offset + exp(−(a − center)² / (2·width²)),
 
     defined on the whole real line (the extension r̃ that Figure 3.1 contrasts with the padded
-    reward), while the environment pays r(a) = r̃(clip(a, low, high)). The defaults, for [−1, 1], put
-    the peak at ``center = 0.9·high``, give it ``width = 0.2`` (a tenth of the interval) and fix the
-    policy mean at ``mu = 0.8``, a distance 0.2 from the bound.
+    reward), while the environment pays r(a) = r̃(clip(a, low, high)). The defaults, for [−1, 1],
+    put the peak at ``center = 0.9·high``, give it ``width = 0.2`` (a tenth of the interval) and
+    fix the policy mean at ``mu = 0.8``, a distance 0.2 from the bound.
 
     Attributes:
         low: lower action bound.
@@ -152,6 +153,26 @@ def _quad_gaussian(f: Callable[[float], float], lo: float, hi: float, mu: float)
     return _quad(f, lo, hi)
 
 
+def _scalar_functions(
+    setup: BoundarySetup, mu: float, sigma: float
+) -> tuple[Callable[[float], float], Callable[[float], float], Callable[[float], float]]:
+    """Plain-float r̃, r̃' and the N(μ, σ) density, for fast quadrature integrands."""
+    c, w, off = setup.center, setup.width, setup.offset
+    norm_const = 1.0 / (sigma * math.sqrt(2 * math.pi))
+
+    def r_ext(a: float) -> float:
+        return off + math.exp(-0.5 * ((a - c) / w) ** 2)
+
+    def r_slope(a: float) -> float:
+        u = (a - c) / w
+        return -u / w * math.exp(-0.5 * u * u)
+
+    def pdf(a: float) -> float:
+        return norm_const * math.exp(-0.5 * ((a - mu) / sigma) ** 2)
+
+    return r_ext, r_slope, pdf
+
+
 def gaussian_objective(setup: BoundarySetup, sigma: float, mu: float | None = None) -> float:
     """J(μ) = E_{a~N(μ,σ)}[r(clip(a))], the objective of §3.2 (inner expectation of Eq. 2.2).
 
@@ -166,13 +187,12 @@ def gaussian_objective(setup: BoundarySetup, sigma: float, mu: float | None = No
         J(μ).
     """
     mu = setup.mu if mu is None else mu
-    interior = _quad_gaussian(
-        lambda a: float(setup.reward(a)) * stats.norm.pdf(a, mu, sigma), setup.low, setup.high, mu
-    )
+    r_ext, _, pdf = _scalar_functions(setup, mu, sigma)
+    interior = _quad_gaussian(lambda a: r_ext(a) * pdf(a), setup.low, setup.high, mu)
     return (
         interior
-        + float(setup.reward(setup.low)) * stats.norm.cdf(setup.low, mu, sigma)
-        + float(setup.reward(setup.high)) * stats.norm.sf(setup.high, mu, sigma)
+        + r_ext(setup.low) * stats.norm.cdf(setup.low, mu, sigma)
+        + r_ext(setup.high) * stats.norm.sf(setup.high, mu, sigma)
     )
 
 
@@ -202,29 +222,27 @@ def gaussian_gradients_quad(setup: BoundarySetup, sigma: float) -> dict[str, flo
         A dict keyed by :data:`GAUSSIAN_KEYS`.
     """
     mu, lo, hi = setup.mu, setup.low, setup.high
-    r_lo, r_hi = float(setup.reward(lo)), float(setup.reward(hi))
-
-    def pdf(a: float) -> float:
-        return stats.norm.pdf(a, mu, sigma)
+    r_ext, r_slope, pdf = _scalar_functions(setup, mu, sigma)
+    r_lo, r_hi = r_ext(lo), r_ext(hi)
 
     def score(a: float) -> float:
         return (a - mu) / sigma**2
 
-    interior = _quad_gaussian(lambda a: float(setup.reward(a)) * score(a) * pdf(a), lo, hi, mu)
+    interior = _quad_gaussian(lambda a: r_ext(a) * score(a) * pdf(a), lo, hi, mu)
     mass_lo, mass_hi = stats.norm.cdf(lo, mu, sigma), stats.norm.sf(hi, mu, sigma)
     z_lo, z_hi = (lo - mu) / sigma, (hi - mu) / sigma
     # ∂_μ log Φ(z_l) and ∂_μ log(1 − Φ(z_h)), in log space so that tiny masses stay finite.
     atom_score_lo = -np.exp(stats.norm.logpdf(z_lo) - stats.norm.logcdf(z_lo)) / sigma
     atom_score_hi = np.exp(stats.norm.logpdf(z_hi) - stats.norm.logsf(z_hi)) / sigma
     return {
-        "true": _quad_gaussian(lambda a: float(setup.reward_slope(a)) * pdf(a), lo, hi, mu),
+        "true": _quad_gaussian(lambda a: r_slope(a) * pdf(a), lo, hi, mu),
         "approach1": interior
         + r_lo * _quad(lambda a: score(a) * pdf(a), -np.inf, lo)
         + r_hi * _quad(lambda a: score(a) * pdf(a), hi, np.inf),
         "approach2": interior + r_lo * score(lo) * mass_lo + r_hi * score(hi) * mass_hi,
         "censored": interior + r_lo * atom_score_lo * mass_lo + r_hi * atom_score_hi * mass_hi,
         "extended": sum(
-            _quad_gaussian(lambda a: float(setup.reward_extended(a)) * score(a) * pdf(a), a, b, mu)
+            _quad_gaussian(lambda a: r_ext(a) * score(a) * pdf(a), a, b, mu)
             for a, b in ((-np.inf, lo), (lo, hi), (hi, np.inf))
         ),
     }
@@ -301,6 +319,22 @@ def beta_shape_from_moments(
     return m * kappa, (1 - m) * kappa
 
 
+def _beta_score_coefficients(
+    mean: float, std: float, low: float, high: float
+) -> tuple[float, float, float]:
+    """(c_x, c_1mx, c_0) with ∂ log π/∂μ = c_x log x + c_1mx log(1 − x) + c_0 (see
+    :func:`beta_score_mean`)."""
+    width = high - low
+    alpha, beta = beta_shape_from_moments(mean, std, low, high)
+    kappa = alpha + beta
+    m, v = alpha / kappa, (std / width) ** 2
+    d_alpha = (kappa + m * (1 - 2 * m) / v) / width
+    d_beta = (-kappa + (1 - m) * (1 - 2 * m) / v) / width
+    psi_k = special.digamma(kappa)
+    c_0 = d_alpha * (psi_k - special.digamma(alpha)) + d_beta * (psi_k - special.digamma(beta))
+    return float(d_alpha), float(d_beta), float(c_0)
+
+
 def beta_score_mean(
     log_x: np.ndarray, log_1mx: np.ndarray, mean: float, std: float, low: float, high: float
 ) -> np.ndarray:
@@ -322,22 +356,53 @@ def beta_score_mean(
     Returns:
         The score, shaped like ``log_x``.
     """
-    width = high - low
-    alpha, beta = beta_shape_from_moments(mean, std, low, high)
-    m, v, kappa = alpha / (alpha + beta), (std / width) ** 2, alpha + beta
-    d_alpha = kappa + m * (1 - 2 * m) / v
-    d_beta = -kappa + (1 - m) * (1 - 2 * m) / v
-    psi_k = special.digamma(kappa)
-    score_alpha = np.asarray(log_x) + psi_k - special.digamma(alpha)
-    score_beta = np.asarray(log_1mx) + psi_k - special.digamma(beta)
-    return (score_alpha * d_alpha + score_beta * d_beta) / width
+    c_x, c_1mx, c_0 = _beta_score_coefficients(mean, std, low, high)
+    return c_x * np.asarray(log_x) + c_1mx * np.asarray(log_1mx) + c_0
 
 
-def _beta_expect(g: Callable[[float], float], alpha: float, beta: float, weight: str) -> float:
-    """∫₀¹ g(x) w(x) x^{α−1}(1 − x)^{β−1} dx / B(α, β), w = 1, log x or log(1 − x) (QUADPACK QAWS,
-    which integrates the endpoint singularities of small α or β exactly)."""
-    val = integrate.quad(g, 0.0, 1.0, weight=weight, wvar=(alpha - 1, beta - 1), **_QUAD)[0]
-    return float(val * np.exp(-special.betaln(alpha, beta)))
+def _beta_side(
+    h: Callable[[float, float], float], p: float, q: float, t_end: float, log_b: float
+) -> float:
+    """∫₀^t_end h(log t, log(1 − t)) t^{p−1}(1 − t)^{q−1} dt / B, the near-end part of a Beta
+    expectation. For p < 1 the substitution t = u^{1/p} removes the algebraic singularity at 0
+    (t^{p−1} dt = du/p) and keeps log t exact even where t underflows."""
+    if p >= 1:
+
+        def f(t: float) -> float:
+            lt, l1t = math.log(t), math.log1p(-t)
+            return h(lt, l1t) * math.exp((p - 1) * lt + (q - 1) * l1t - log_b)
+
+        return _quad(f, 0.0, t_end)
+
+    def g(u: float) -> float:
+        lt = math.log(u) / p
+        l1t = math.log1p(-math.exp(lt))
+        return h(lt, l1t) * math.exp((q - 1) * l1t - log_b) / p
+
+    return _quad(g, 0.0, t_end**p)
+
+
+def _beta_expect(h: Callable[[float, float], float], alpha: float, beta: float) -> float:
+    """E[h(log x, log(1 − x))] for x ~ Beta(α, β) by quadrature, split at the mean: x near 0 and
+    y = 1 − x near 1 are each integrated in their own variable, so both ends keep full precision
+    (for β ≪ 1 most of the mass lies closer to 1 than a double can resolve in x)."""
+    m, log_b = alpha / (alpha + beta), float(special.betaln(alpha, beta))
+    left = _beta_side(h, alpha, beta, m, log_b)
+    right = _beta_side(lambda ly, l1y: h(l1y, ly), beta, alpha, 1 - m, log_b)
+    return left + right
+
+
+def _unit_reward(setup: BoundarySetup) -> Callable[[float, float], float]:
+    """r(a) as a function of (log x, log(1 − x)), a = low + (high − low) x."""
+    r_ext, _, _ = _scalar_functions(setup, setup.mu, 1.0)
+    lo, hi = setup.low, setup.high
+
+    def r(log_x: float, log_1mx: float) -> float:
+        if log_x < log_1mx:  # x < 1/2: measure from low
+            return r_ext(lo + (hi - lo) * math.exp(log_x))
+        return r_ext(hi - (hi - lo) * math.exp(log_1mx))
+
+    return r
 
 
 def beta_objective_quad(setup: BoundarySetup, sigma: float, mu: float | None = None) -> float:
@@ -353,13 +418,12 @@ def beta_objective_quad(setup: BoundarySetup, sigma: float, mu: float | None = N
     """
     mu = setup.mu if mu is None else mu
     alpha, beta = beta_shape_from_moments(mu, sigma, setup.low, setup.high)
-    width = setup.high - setup.low
-    return _beta_expect(lambda x: float(setup.reward(setup.low + width * x)), alpha, beta, "alg")
+    return _beta_expect(_unit_reward(setup), alpha, beta)
 
 
 def beta_gradient_quad(setup: BoundarySetup, sigma: float) -> float:
     """E_{a~π}[r(a) ∂_μ log π(a)] for the Beta policy (Eq. 2.4 with the score of
-    :func:`beta_score_mean`), by QAWS quadrature of its log x, log(1 − x) and constant parts.
+    :func:`beta_score_mean`), by quadrature.
 
     Args:
         setup: the example.
@@ -368,23 +432,10 @@ def beta_gradient_quad(setup: BoundarySetup, sigma: float) -> float:
     Returns:
         The expected score-function gradient with respect to the mean.
     """
-    lo, hi = setup.low, setup.high
-    alpha, beta = beta_shape_from_moments(setup.mu, sigma, lo, hi)
-    width = hi - lo
-
-    def r(x: float) -> float:
-        return float(setup.reward(lo + width * x))
-
-    plain, with_log_x, with_log_1mx = (
-        _beta_expect(r, alpha, beta, w) for w in ("alg", "alg-loga", "alg-logb")
-    )
-    # The score is affine in (log x, log(1 − x)): score = c_x log x + c_1mx log(1 − x) + c_0.
-    c_x, c_1mx, c_0 = (
-        float(beta_score_mean(np.array(lx), np.array(l1), setup.mu, sigma, lo, hi))
-        for lx, l1 in ((1.0, 0.0), (0.0, 1.0), (0.0, 0.0))
-    )
-    c_x, c_1mx = c_x - c_0, c_1mx - c_0
-    return c_x * with_log_x + c_1mx * with_log_1mx + c_0 * plain
+    alpha, beta = beta_shape_from_moments(setup.mu, sigma, setup.low, setup.high)
+    c_x, c_1mx, c_0 = _beta_score_coefficients(setup.mu, sigma, setup.low, setup.high)
+    r = _unit_reward(setup)
+    return _beta_expect(lambda lx, l1x: r(lx, l1x) * (c_x * lx + c_1mx * l1x + c_0), alpha, beta)
 
 
 def beta_gradient_fd(setup: BoundarySetup, sigma: float, step: float | None = None) -> float:
@@ -464,10 +515,11 @@ def boundary_bias(
     * ``bias_approach1``, ``bias_approach2``, ``bias_censored``: estimator − ``true_quad``;
     * ``bias_beta``: ``beta_quad`` − ``beta_true_quad``;
     * ``bias_thesis``: ``approach1_quad`` − ``extended_quad``, the bias of g'_q as §3.2 writes it
-      (two tail integrals of π ∇log π [Q(±h) − Q(a)]).
+      (two tail integrals of π ∇log π [Q(±h) − Q(a)]); ``bias_thesis_approach2`` the same for g''_q.
 
     Beta entries are NaN where no Beta has the σ (σ ≥ (high − low)·√(m(1 − m))). ``beta_alpha``,
-    ``beta_beta`` hold its shape parameters.
+    ``beta_beta`` hold its shape parameters; in the default example β < 1 from σ ≈ 0.18 on, outside
+    the α, β > 1 regime of §3.3 (the score-function gradient is still unbiased there).
 
     Args:
         sigmas: the σ grid (default 0.05, 0.10, …, 0.50 in units of the half-width).
@@ -483,7 +535,9 @@ def boundary_bias(
     sig = np.linspace(0.05, 0.5, 10) * half if sigmas is None else np.asarray(sigmas, float)
     rng = np.random.default_rng(seed)
     keys = [f"{k}_{s}" for k in (*GAUSSIAN_KEYS, "beta") for s in ("quad", "mc", "se")]
-    out = {k: np.full(sig.size, np.nan) for k in [*keys, "beta_true_quad", "beta_alpha", "beta_beta"]}
+    out = {
+        k: np.full(sig.size, np.nan) for k in [*keys, "beta_true_quad", "beta_alpha", "beta_beta"]
+    }
     for i, s in enumerate(sig):
         for k, v in gaussian_gradients_quad(setup, s).items():
             out[f"{k}_quad"][i] = v
@@ -502,6 +556,7 @@ def boundary_bias(
         out[f"bias_{k}"] = out[f"{k}_quad"] - out["true_quad"]
     out["bias_beta"] = out["beta_quad"] - out["beta_true_quad"]
     out["bias_thesis"] = out["approach1_quad"] - out["extended_quad"]
+    out["bias_thesis_approach2"] = out["approach2_quad"] - out["extended_quad"]
     out["sigma"] = sig
     return out
 
@@ -510,7 +565,7 @@ def plot_bias(
     path: str | Path,
     result: dict[str, np.ndarray] | None = None,
     setup: BoundarySetup | None = None,
-    sigma_shown: float = 0.3,
+    sigma_shown: float = 0.15,
 ) -> Path:
     """Write the Figure 3.1 analysis as a PNG: the setting, the gradients and their biases vs σ.
 
@@ -548,7 +603,7 @@ def plot_bias(
         alpha, beta = beta_shape_from_moments(setup.mu, sigma_shown, lo, hi)
         x = np.linspace(lo, hi, 801)[1:-1]
         bpdf = stats.beta.pdf((x - lo) / (hi - lo), alpha, beta)
-        ax0.plot(x, bpdf / bpdf[len(x) // 10 : -len(x) // 10].max(), "C2", label="Beta, same μ, σ")
+        ax0.plot(x, bpdf / bpdf.max(), "C2", label="Beta, same μ, σ (scaled)")
     except ValueError:
         pass
     for b in (lo, hi):
@@ -561,9 +616,9 @@ def plot_bias(
     sig = res["sigma"]
     curves = (
         ("true", "true ∂J/∂μ, J = E[r(clip a)]", "k"),
-        ("approach1", "approach 1: ∇log N(a)", "C0"),
+        ("approach1", "approach 1: ∇log N(a) (= true)", "C0"),
         ("approach2", "approach 2: ∇log N(a')", "C3"),
-        ("censored", "censored likelihood of a'", "C1"),
+        ("censored", "censored likelihood of a' (= true)", "C1"),
         ("extended", "∂/∂μ E[r̃(a)] (thesis reference)", "C7"),
         ("beta", "Beta: ∇log π(a)", "C2"),
     )
@@ -578,27 +633,24 @@ def plot_bias(
     ax1.legend(fontsize=7)
 
     biases = (
-        ("bias_approach2", "approach2", "true", "approach 2 − true", "C3"),
-        ("bias_approach1", "approach1", "true", "approach 1 − true (0)", "C0"),
-        ("bias_censored", "censored", "true", "censored − true (0)", "C1"),
-        ("bias_beta", "beta", None, "Beta − true Beta gradient (0)", "C2"),
-        ("bias_thesis", "approach1", "extended", "approach 1 − ∂E[r̃] (§3.2 formula)", "C7"),
+        ("bias_approach2", "approach 2 − true", "C3"),
+        ("bias_approach1", "approach 1 − true (= 0)", "C0"),
+        ("bias_censored", "censored − true (= 0)", "C1"),
+        ("bias_beta", "Beta − true Beta gradient (= 0)", "C2"),
+        ("bias_thesis", "approach 1 − ∂E[r̃] (the §3.2 formula)", "C7"),
+        ("bias_thesis_approach2", "approach 2 − ∂E[r̃]", "C5"),
     )
-    for key, est, ref, label, c in biases:
+    for key, label, c in biases:
         ax2.plot(sig, res[key], color=c, label=label, marker=".")
-        if ref is not None:  # MC of the difference, with common random numbers not exploited
-            diff = res[f"{est}_mc"] - res[f"{ref}_mc"]
-            err = 2 * np.hypot(res[f"{est}_se"], res[f"{ref}_se"])
-        else:
-            diff, err = res["beta_mc"] - res["beta_true_quad"], 2 * res["beta_se"]
-        ax2.errorbar(sig, diff, err, fmt="none", color=c, capsize=2, alpha=0.6)
     beta_lt_1 = res["beta_beta"] < 1
     if beta_lt_1.any():
-        ax2.axvspan(sig[beta_lt_1].min(), sig.max(), color="C2", alpha=0.07, label="Beta with β < 1")
+        ax2.axvspan(
+            sig[beta_lt_1].min(), sig.max(), color="C2", alpha=0.07, label="Beta with β < 1"
+        )
     ax2.axhline(0, color="gray", lw=0.8)
     ax2.set_xlabel("σ")
     ax2.set_ylabel("bias of the expected gradient")
-    ax2.set_title(f"Bias vs σ (distance μ to bound = {hi - setup.mu:g})")
+    ax2.set_title(f"Bias vs σ, by quadrature (μ is {hi - setup.mu:g} from the bound)")
     ax2.legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
@@ -663,7 +715,9 @@ def _per_sample_scores(
 ) -> torch.Tensor:
     """Autograd scores ∇_θ log p(x_i; θ) for every sample: each sample gets its own leaf copy of
     the parameters, so one backward pass gives all the per-sample gradients."""
-    p1, p2 = (torch.full((len(x),), float(p), dtype=torch.float64, requires_grad=True) for p in params)
+    p1, p2 = (
+        torch.full((len(x),), float(p), dtype=torch.float64, requires_grad=True) for p in params
+    )
     make(p1, p2).log_prob(torch.from_numpy(x)).sum().backward()
     return torch.stack([p1.grad, p2.grad], dim=1)
 
@@ -736,7 +790,7 @@ def diagonal_curvature(k: np.ndarray | float) -> np.ndarray:
 def beta_loglik_curves(
     true_alphas: Sequence[float] = tuple(range(2, 21, 2)),
     alphas: np.ndarray | None = None,
-    n_samples: int = 1000,
+    n_samples: int = 10_000,
     seed: int = 0,
 ) -> dict[str, np.ndarray]:
     """Figure 3.3: averaged log-likelihood (1/N) Σᵢ log f(xᵢ; α, α) of Beta samples, against α = β.
@@ -771,8 +825,11 @@ def beta_loglik_curves(
     def slope(k: float, s: float) -> float:
         return 2 * (special.digamma(2 * k) - special.digamma(k)) + s
 
-    # The slope decreases strictly in k (concavity), from +∞ at 0 to s < 0 at ∞.
-    argmax = np.array([_bisect(lambda k, s=s: slope(k, s), 1e-8, 1e8) for s in mean_logs])
+    # The slope decreases strictly in k (concavity), from +∞ at 0 to 2 log 2 + s < 0 at ∞
+    # (x(1 − x) ≤ 1/4, with equality only at x = 1/2).
+    argmax = np.array(
+        [optimize.brentq(slope, 1e-8, 1e8, args=(s,), xtol=1e-12, rtol=1e-12) for s in mean_logs]
+    )
     return {
         "alpha": grid,
         "true_alpha": true,
@@ -780,12 +837,6 @@ def beta_loglik_curves(
         "argmax": argmax,
         "curvature": diagonal_curvature(true),
     }
-
-
-def _bisect(f: Callable[[float], float], lo: float, hi: float) -> float:
-    from scipy.optimize import brentq
-
-    return float(brentq(f, lo, hi, xtol=1e-12, rtol=1e-12))
 
 
 def plot_loglik(path: str | Path, result: dict[str, np.ndarray] | None = None) -> Path:
@@ -799,19 +850,19 @@ def plot_loglik(path: str | Path, result: dict[str, np.ndarray] | None = None) -
         ``path`` as a :class:`~pathlib.Path`.
     """
     res = beta_loglik_curves() if result is None else result
-    fig = Figure(figsize=(12, 4.4), dpi=110)
+    fig = Figure(figsize=(13, 4.6), dpi=110)
     ax0, ax1 = fig.subplots(1, 2)
     grid = res["alpha"]
     for i, (k0, curve) in enumerate(zip(res["true_alpha"], res["loglik"], strict=True)):
         c = f"C{i % 10}"
-        ax0.plot(grid, curve, color=c, label=f"samples from α = β = {k0:g}")
+        ax0.plot(grid, curve, color=c, label=f"samples from\nα = β = {k0:g}")
         j = int(np.argmax(curve))
         ax0.plot(grid[j], curve[j], "o", color=c, ms=4)
     ax0.set_ylim(max(np.min(res["loglik"]), -2.0), np.max(res["loglik"]) + 0.1)
     ax0.set_xlabel("α = β")
     ax0.set_ylabel("averaged log-likelihood (1/N) Σ log f(xᵢ; α, α)")
     ax0.set_title("Fig. 3.3: Beta log-likelihood along α = β (dots: maxima)")
-    ax0.legend(fontsize=7, ncol=2, loc="lower right")
+    ax0.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
 
     k = np.geomspace(0.2, 100, 200)
     ax1.loglog(k, diagonal_curvature(k), "k", label="2ψ₁(k) − 4ψ₁(2k) (Fisher along α = β)")
@@ -857,6 +908,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("outdir", nargs="?", type=Path, default=Path("docs"))
     parser.add_argument("--samples", type=int, default=200_000, help="Monte Carlo draws per σ")
+    parser.add_argument(
+        "--fisher-samples", type=int, default=100_000, help="Monte Carlo draws per Fisher matrix"
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     args.outdir.mkdir(parents=True, exist_ok=True)
@@ -872,19 +926,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"n={args.samples})"
     )
     print("\n".join(_bias_table(res)))
-    print(f"{'sigma':>6} {'bias appr.2':>12} {'bias thesis':>12} {'bias Beta':>12}")
+    print(f"{'sigma':>6} {'bias appr.2':>12} {'bias thesis':>12} {'bias Beta (FD error)':>21}")
     for i, s in enumerate(res["sigma"]):
         print(
             f"{s:6.3f} {res['bias_approach2'][i]:+12.5f} {res['bias_thesis'][i]:+12.5f} "
-            f"{res['bias_beta'][i]:+12.2e}"
+            f"{res['bias_beta'][i]:+21.2e}"
         )
-    print("Appendix A: Fisher information, analytic [Monte Carlo, n=100000]")
+    n_f = args.fisher_samples
+    print(f"Appendix A: Fisher information, analytic vs Monte Carlo (n={n_f})")
     for mu, sigma in ((0.0, 1.0), (0.8, 0.3)):
-        exact, est = fisher_normal(mu, sigma), fisher_normal_mc(mu, sigma, seed=args.seed).mean
-        print(f"  Normal(mu={mu:g}, sigma={sigma:g}): {_fmt(exact)} [{_fmt(est)}]")
+        exact, est = fisher_normal(mu, sigma), fisher_normal_mc(mu, sigma, n_f, args.seed).mean
+        print(f"  Normal(mu={mu:g}, sigma={sigma:g}): {_fmt(exact)} vs MC {_fmt(est)}")
     for alpha, beta in ((2.0, 2.0), (1.5, 6.0)):
-        exact, est = fisher_beta(alpha, beta), fisher_beta_mc(alpha, beta, seed=args.seed).mean
-        print(f"  Beta(alpha={alpha:g}, beta={beta:g}): {_fmt(exact)} [{_fmt(est)}]")
+        exact, est = fisher_beta(alpha, beta), fisher_beta_mc(alpha, beta, n_f, args.seed).mean
+        print(f"  Beta(alpha={alpha:g}, beta={beta:g}): {_fmt(exact)} vs MC {_fmt(est)}")
     print(f"wrote {bias_png} and {loglik_png}")
     return 0
 
