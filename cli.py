@@ -25,6 +25,7 @@ from beta_rl.errors import ConfigError
 
 CONFIG_PACKAGE = "beta_rl.conf"
 _GROUP_OVERRIDE = re.compile(r"^[+~]?([a-z_]+)=([A-Za-z0-9_.,\-]*)$")
+_KEY_OVERRIDE = re.compile(r"^([A-Za-z_][\w]*(?:\.[\w]+)*)=")
 
 
 def _fail(message: str) -> None:
@@ -54,6 +55,34 @@ def check_group_overrides(args: list[str]) -> None:
                 _fail(f"{group}={option} is not an option; allowed: {', '.join(options)}")
 
 
+def check_key_overrides(args: list[str]) -> None:
+    """Reject ``KEY=VALUE`` for a key the config does not have, in one line (Hydra's message
+    spans many lines). The config checked is the defaults with the command's group choices (the
+    first option of a sweep); ``+KEY=``, ``~KEY``, ``hydra.*`` and flags are left to Hydra."""
+    from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf
+
+    root = resources.files(CONFIG_PACKAGE)
+    groups = {p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("_")}
+    choices, keys = [], []
+    for arg in args:
+        match = _GROUP_OVERRIDE.match(arg)
+        if match and match.group(1) in groups:
+            choices.append(f"{match.group(1)}={match.group(2).split(',')[0]}")
+            continue
+        match = _KEY_OVERRIDE.match(arg)
+        if match and not match.group(1).startswith("hydra."):
+            keys.append((arg, match.group(1)))
+    if not keys:
+        return
+    with initialize_config_module(CONFIG_PACKAGE, version_base=None):
+        cfg = compose("config", overrides=choices)
+    missing = object()
+    for arg, key in keys:
+        if OmegaConf.select(cfg, key, default=missing) is missing:
+            _fail(f"{arg}: no such config key; to add a new one write +{arg}")
+
+
 @hydra.main(version_base=None, config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config")
 def run(cfg: DictConfig) -> float:
     """Train one job; print a summary line. Returns the final evaluation return (for sweepers)."""
@@ -76,6 +105,7 @@ def run(cfg: DictConfig) -> float:
 def main() -> None:
     """Console-script entry point."""
     check_group_overrides(sys.argv[1:])
+    check_key_overrides(sys.argv[1:])
     run()
 
 

@@ -74,6 +74,12 @@ def test_float_budgets_with_integral_values_are_accepted():
             "inverted_double_pendulum, inverted_pendulum, mountaincar, pendulum, walker2d",
         ),
         (["total_frames=-1"], "total_frames=-1: must be an integer >= 1"),
+        (["foo=1"], "foo=1: no such config key; to add a new one write +foo=1"),
+        (
+            ["algo=trpo", "algo.lr_actor=0.1"],
+            "algo.lr_actor=0.1: no such config key; to add a new one write +algo.lr_actor=0.1",
+        ),
+        (["algo=acer", "replay_ratio=-2"], "replay_ratio=-2: must be >= 0.0"),
         (["seed=abc"], "seed=abc: must be an integer >= 0"),
         (
             ["dist=gaussian", "dist.clip=sideways", "total_frames=10"],
