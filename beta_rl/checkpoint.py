@@ -15,10 +15,19 @@ from typing import Any
 
 import numpy as np
 import torch
+from omegaconf import DictConfig, OmegaConf
 
 from beta_rl.errors import ConfigError
 
-__all__ = ["FORMAT", "load_checkpoint", "rng_state", "save_checkpoint", "set_rng_state"]
+__all__ = [
+    "FORMAT",
+    "load_checkpoint",
+    "restore_training",
+    "rng_state",
+    "save_checkpoint",
+    "save_training",
+    "set_rng_state",
+]
 
 FORMAT = "beta-rl/1"
 
@@ -65,3 +74,41 @@ def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
+
+
+def save_training(
+    path: str | Path,
+    cfg: DictConfig,
+    loss: torch.nn.Module,
+    optimizers: dict[str, torch.optim.Optimizer],
+    counters: dict[str, int],
+) -> Path:
+    """A trainer's checkpoint: the resolved config, the loss module's state, each optimizer's
+    state under its name, the RNG states and the counters (frames, iteration, ...)."""
+    state: dict[str, Any] = {
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "loss": loss.state_dict(),
+        **{name: optim.state_dict() for name, optim in optimizers.items()},
+        "rng": rng_state(),
+        **counters,
+    }
+    return save_checkpoint(path, state)
+
+
+def restore_training(
+    path: str | Path,
+    loss: torch.nn.Module,
+    optimizers: dict[str, torch.optim.Optimizer],
+    counters: tuple[str, ...],
+) -> dict[str, int]:
+    """Load a :func:`save_training` checkpoint into ``loss`` and ``optimizers``, restore the RNG
+    states, and return the named counters."""
+    state = load_checkpoint(path)
+    missing = [k for k in ("loss", "rng", *optimizers, *counters) if k not in state]
+    if missing:
+        raise ConfigError(f"resume={path}: the checkpoint lacks {', '.join(missing)}")
+    loss.load_state_dict(state["loss"])
+    for name, optim in optimizers.items():
+        optim.load_state_dict(state[name])
+    set_rng_state(state["rng"])
+    return {k: int(state[k]) for k in counters}

@@ -109,3 +109,20 @@ def test_acer_runs_on_other_tasks_and_dists(tmp_path, env, dist):
     summary = train(cfg, tmp_path)
     assert summary["frames"] == 120
     assert summary["final_return"] == summary["final_return"]  # evaluated, not NaN
+
+
+def test_acer_refuses_a_trpo_checkpoint_in_one_line(tmp_path):
+    trpo = compose_config(
+        "algo=trpo",
+        "env=pendulum",
+        "logger=none",
+        "algo.num_workers=1",
+        "algo.envs_per_worker=2",
+        "algo.frames_per_batch=64",
+        "total_frames=64",
+        "eval.episodes=1",
+    )
+    train(trpo, tmp_path / "trpo")
+    ckpt = tmp_path / "trpo" / "checkpoints" / "last.pt"
+    with pytest.raises(ConfigError, match=r"the checkpoint lacks optim, updates$"):
+        train(compose_config(*TINY, "env=pendulum", f"resume={ckpt}"), tmp_path / "acer")

@@ -24,14 +24,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import ValueOperator
 from torchrl.objectives import SoftUpdate
 
-from beta_rl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from beta_rl.checkpoint import restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps
 from beta_rl.models import ActionValueMLP, RunningNorm, mlp
 from beta_rl.objectives.acer import ACERLoss
@@ -163,14 +163,13 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
         storage=LazyTensorStorage(max(n_envs, int(algo.buffer_frames) // seg_len), device=device),
         batch_size=per_update,
     )
+    optimizers = {"optim": optim}
     frames, iteration, updates = 0, 0, 0
     if cfg.get("resume"):
-        state = load_checkpoint(cfg.resume)
-        loss.load_state_dict(state["loss"])
-        optim.load_state_dict(state["optim"])
-        set_rng_state(state["rng"])
-        frames, iteration = int(state["frames"]), int(state["iteration"])
-        updates = int(state["updates"])
+        counters = restore_training(
+            cfg.resume, loss, optimizers, ("frames", "iteration", "updates")
+        )
+        frames, iteration, updates = (counters[k] for k in ("frames", "iteration", "updates"))
     total = int(cfg.total_frames)
     iterations = max(0, math.ceil((total - frames) / frames_per_batch))
     last_eval = float("nan")
@@ -214,18 +213,8 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
         }
 
     def checkpoint() -> None:
-        save_checkpoint(
-            ckpt_path,
-            {
-                "config": OmegaConf.to_container(cfg, resolve=True),
-                "loss": loss.state_dict(),
-                "optim": optim.state_dict(),
-                "rng": rng_state(),
-                "frames": frames,
-                "iteration": iteration,
-                "updates": updates,
-            },
-        )
+        counters = {"frames": frames, "iteration": iteration, "updates": updates}
+        save_training(ckpt_path, cfg, loss, optimizers, counters)
 
     progress = Progress(total)
     progress.update(frames)

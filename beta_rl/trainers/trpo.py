@@ -19,11 +19,11 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torch import nn
 from torchrl.modules import ValueOperator
 
-from beta_rl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from beta_rl.checkpoint import restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps
 from beta_rl.models import RunningNorm, mlp
 from beta_rl.objectives.trpo import TRPOLoss
@@ -83,13 +83,11 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
         lmbda=float(algo.lmbda),
     ).to(device)
     critic_optim = torch.optim.Adam(critic.parameters(), lr=float(algo.critic_lr))
+    optimizers = {"critic_optim": critic_optim}
     frames, iteration = 0, 0
     if cfg.get("resume"):
-        state = load_checkpoint(cfg.resume)
-        loss.load_state_dict(state["loss"])
-        critic_optim.load_state_dict(state["critic_optim"])
-        set_rng_state(state["rng"])
-        frames, iteration = int(state["frames"]), int(state["iteration"])
+        counters = restore_training(cfg.resume, loss, optimizers, ("frames", "iteration"))
+        frames, iteration = counters["frames"], counters["iteration"]
     total = int(cfg.total_frames)
     iterations = max(0, math.ceil((total - frames) / frames_per_batch))
     last_eval = float("nan")
@@ -116,17 +114,7 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     ckpt_path = Path(run_dir) / "checkpoints" / "last.pt"
 
     def checkpoint() -> None:
-        save_checkpoint(
-            ckpt_path,
-            {
-                "config": OmegaConf.to_container(cfg, resolve=True),
-                "loss": loss.state_dict(),
-                "critic_optim": critic_optim.state_dict(),
-                "rng": rng_state(),
-                "frames": frames,
-                "iteration": iteration,
-            },
-        )
+        save_training(ckpt_path, cfg, loss, optimizers, {"frames": frames, "iteration": iteration})
 
     progress = Progress(total)
     progress.update(frames)
