@@ -50,18 +50,6 @@ from beta_rl.trainers.common import (
 
 __all__ = ["build", "train"]
 
-#: Per-update diagnostics of ACERLoss that are averaged and logged.
-_LOSS_METRICS = (
-    "loss_critic",
-    "policy_objective",
-    "kl_average",
-    "entropy",
-    "rho",
-    "rho_truncated",
-    "trust_region_active",
-    "q_retrace",
-)
-
 
 @dataclass
 class _Window:
@@ -194,6 +182,7 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
     replay_start = int(algo.replay_start_frames)
     max_grad_norm = float(algo.max_grad_norm)
     keys = loss.in_keys
+    logged = [k for k in loss.out_keys if k != "loss_objective"]  # averaged per log line
 
     def update(batch) -> dict[str, float]:
         out = loss(batch)
@@ -207,7 +196,7 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
         average.step()
         loss.sync_average_buffers()
         return {
-            **{k: out[k].item() for k in _LOSS_METRICS},
+            **{k: out[k].item() for k in logged},
             "grad_norm_actor": actor_norm.item(),
             "grad_norm_critic": critic_norm.item(),
         }
