@@ -328,6 +328,7 @@ class ACERLoss(LossModule):
         # π_φ with the statistics φ as leaves, so that g and k are gradients with respect to φ.
         stats = self._stats(obs)
         leaves = stats.detach().clone().requires_grad_(True)
+        phi_leaves = [leaves[key] for key in self._stat_keys]  # the order of g, k and φ below
         dist = self.actor_network.build_dist_from_params(leaves)
         # μ, from the statistics stored at collection time (detached: they are data).
         behaviour = self.actor_network.build_dist_from_params(
@@ -336,10 +337,11 @@ class ACERLoss(LossModule):
 
         log_pi = dist.log_prob(action)
         with torch.no_grad():
-            rho = (log_pi - tensordict[keys.sample_log_prob].detach()).exp()
             a_prime = dist.sample()
-            rho_prime = (dist.log_prob(a_prime) - behaviour.log_prob(a_prime)).exp()
         log_pi_prime = dist.log_prob(a_prime)
+        with torch.no_grad():
+            rho = (log_pi - tensordict[keys.sample_log_prob].detach()).exp()
+            rho_prime = (log_pi_prime - behaviour.log_prob(a_prime)).exp()
 
         q_tilde, value, adv_mean = self.dueling_q(obs, action, dist)
         with torch.no_grad():
@@ -368,12 +370,12 @@ class ACERLoss(LossModule):
             + self.entropy_coeff * entropy
         )
         # retain_graph: a distribution may share tensors built from φ between both graphs.
-        g = torch.autograd.grad(objective.sum(), list(leaves.values()), retain_graph=True)
+        g = torch.autograd.grad(objective.sum(), phi_leaves, retain_graph=True)
         # k: the gradient of KL(π_avg‖π_φ) with respect to φ.
         with torch.no_grad():
             avg = self.actor_network.build_dist_from_params(self._stats(obs, average=True))
         kl = _kl(avg, dist)
-        k = torch.autograd.grad(kl.sum(), list(leaves.values()))
+        k = torch.autograd.grad(kl.sum(), phi_leaves)
         g_flat, k_flat = torch.cat(g, -1), torch.cat(k, -1)
         z = trust_region_projection(g_flat, k_flat, self.delta)
         phi = torch.cat([stats[key] for key in self._stat_keys], -1)
