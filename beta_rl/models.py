@@ -5,10 +5,24 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+from omegaconf import DictConfig
 from torch import nn
+from torchrl.data import TensorSpec
 from torchrl.modules import MLP
 
-__all__ = ["ActionValueMLP", "RBFFeatures", "RunningNorm", "linear_readout", "mlp"]
+from beta_rl.errors import ConfigError
+
+__all__ = [
+    "ActionValueMLP",
+    "Chain",
+    "ConvEncoder",
+    "Networks",
+    "ObservationEncoder",
+    "RBFFeatures",
+    "RunningNorm",
+    "linear_readout",
+    "mlp",
+]
 
 
 class RBFFeatures(nn.Module):
@@ -142,25 +156,167 @@ def mlp(in_features: int, out_features: int, hidden: list[int], out_scale: float
 
 
 class ActionValueMLP(nn.Module):
-    """A(s, a): an MLP of the normalized observation and the action rescaled to [−1, 1].
+    """A(s, a): a network of the observation's features and the action rescaled to [−1, 1].
 
     ACER's advantage stream of the stochastic dueling network (Wang et al. 2016, §3.3). The
     action is rescaled with the action bounds (centre c, half-range h: (a − c)/h), so that every
     task feeds the network inputs of the same scale; leading batch dimensions are free.
 
     Args:
-        norm: the observation preprocessing (shared with the policy and V).
-        net: maps ``obs_dim + action_dim`` inputs to 1 output.
+        encoder: the observation's features (:class:`RunningNorm` for a vector observation, an
+            :class:`ObservationEncoder` with an image entry), reading every observation input.
+        net: maps ``features + action_dim`` inputs to 1 output.
         low, high: the action bounds, shape ``[action_dim]``.
     """
 
-    def __init__(self, norm: nn.Module, net: nn.Module, low: torch.Tensor, high: torch.Tensor):
+    def __init__(self, encoder: nn.Module, net: nn.Module, low: torch.Tensor, high: torch.Tensor):
         super().__init__()
-        self.norm = norm
+        self.encoder = encoder
         self.net = net
         self.register_buffer("center", ((high + low) / 2).clone())
         self.register_buffer("half_range", ((high - low) / 2).clone())
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        *obs, action = inputs
         a = (action - self.center) / self.half_range
-        return self.net(torch.cat([self.norm(obs), a], dim=-1))
+        return self.net(torch.cat([self.encoder(*obs), a], dim=-1))
+
+
+class ConvEncoder(nn.Module):
+    """A small CNN for an image observation ``[*, C, H, W]`` → ``[*, features]`` (``model=conv``).
+
+    ReLU convolutions then a ReLU linear layer, as the maze-navigation networks of Mnih et al.
+    2016 that the thesis cites for the ATV task (§4.3), scaled down to a 20 × 20 input.
+    """
+
+    def __init__(
+        self,
+        image_shape: Sequence[int],
+        channels: Sequence[int] = (16, 32),
+        kernels: Sequence[int] = (4, 3),
+        strides: Sequence[int] = (2, 2),
+        features: int = 128,
+    ) -> None:
+        super().__init__()
+        if not (len(channels) == len(kernels) == len(strides) >= 1):
+            raise ConfigError(
+                f"model.channels={list(channels)}, model.kernels={list(kernels)}, "
+                f"model.strides={list(strides)}: need lists of the same length >= 1"
+            )
+        layers: list[nn.Module] = []
+        c_in = image_shape[0]
+        for c, k, st in zip(channels, kernels, strides, strict=True):
+            layers += [nn.Conv2d(c_in, c, k, st), nn.ReLU()]
+            c_in = c
+        self.conv = nn.Sequential(*layers, nn.Flatten())
+        with torch.no_grad():
+            try:
+                flat = self.conv(torch.zeros(1, *image_shape)).shape[-1]
+            except RuntimeError:
+                raise ConfigError(
+                    f"model.kernels={list(kernels)}, model.strides={list(strides)}: too large for "
+                    f"a {list(image_shape)} image"
+                ) from None
+        self.linear = nn.Sequential(nn.Linear(flat, features), nn.ReLU())
+        self.image_shape = tuple(image_shape)
+        self.out_features = features
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        lead = image.shape[: image.dim() - 3]
+        x = self.conv(image.reshape(-1, *self.image_shape))
+        return self.linear(x).reshape(*lead, self.out_features)
+
+
+class ObservationEncoder(nn.Module):
+    """Features of an observation with an image entry: the running-normalized vector
+    ``observation`` concatenated with the image's encoding (flattened, or a :class:`ConvEncoder`).
+    """
+
+    def __init__(self, norm: RunningNorm, image: nn.Module) -> None:
+        super().__init__()
+        self.norm = norm
+        self.image = image
+
+    def forward(self, observation: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.norm(observation), self.image(image)], dim=-1)
+
+
+class Chain(nn.Sequential):
+    """``nn.Sequential`` whose first module takes several inputs (one per observation key)."""
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        x = self[0](*inputs)
+        for module in self[1:]:
+            x = module(x)
+        return x
+
+
+MODELS = ("mlp", "conv")
+
+
+class Networks:
+    """Builds the networks of a task's observation layout and a ``model`` config.
+
+    The observation is the vector entry ``observation`` (normalized by one :class:`RunningNorm`
+    that every network shares, updated by the trainer) and at most one image entry ``[C, H, W]``
+    (the ATV's ``local_map``). ``model=mlp`` flattens the image beside the vector; ``model=conv``
+    encodes it with a :class:`ConvEncoder`, one per network (a TRPO step must move the policy's
+    parameters only). The tanh MLP of the algorithm (``hidden``) follows.
+
+    Args:
+        model_cfg: the ``model`` config group.
+        observation_spec: the environment's (batched) observation spec.
+        batch_dims: how many leading batch dimensions the spec has.
+    """
+
+    def __init__(self, model_cfg: DictConfig, observation_spec: TensorSpec, batch_dims: int = 1):
+        self.model = model_cfg
+        if model_cfg.name not in MODELS:
+            raise ConfigError(f"model={model_cfg.name}; allowed: {', '.join(MODELS)}")
+        shapes = {k: tuple(observation_spec[k].shape[batch_dims:]) for k in observation_spec.keys()}  # noqa: SIM118
+        if "observation" not in shapes or len(shapes["observation"]) != 1:
+            raise ConfigError(
+                f"the task's observation entries {shapes} need a vector entry 'observation'"
+            )
+        # Other entries (RewardSum's episode_reward, StepCounter's step_count) are not inputs.
+        images = {k: v for k, v in shapes.items() if len(v) == 3}
+        if len(images) > 1:
+            raise ConfigError(
+                f"the task's image observations {images}: allowed: at most one [C, H, W] image"
+            )
+        self.obs_dim = shapes["observation"][0]
+        self.image_key, self.image_shape = next(iter(images.items()), (None, None))
+        if model_cfg.name == "conv" and self.image_key is None:
+            raise ConfigError("model=conv needs an image observation (env=atv); allowed: model=mlp")
+        self.in_keys = ["observation"] + ([self.image_key] if self.image_key else [])
+        self.norm = RunningNorm(self.obs_dim)
+
+    def encoder(self) -> tuple[nn.Module, int]:
+        """A new encoder of the observation inputs (sharing the norm) and its output width."""
+        if self.image_key is None:
+            return self.norm, self.obs_dim
+        m = self.model
+        if m.name == "conv":
+            image: nn.Module = ConvEncoder(
+                self.image_shape, m.channels, m.kernels, m.strides, int(m.features)
+            )
+            width = image.out_features
+        else:
+            image = nn.Flatten(-3)
+            width = int(torch.Size(self.image_shape).numel())
+        return ObservationEncoder(self.norm, image), self.obs_dim + width
+
+    def trunk(self, out_features: int, hidden: list[int], out_scale: float = 1.0) -> nn.Module:
+        """encoder → tanh MLP with ``out_features`` outputs, reading ``in_keys``."""
+        encoder, width = self.encoder()
+        return Chain(encoder, mlp(width, out_features, hidden, out_scale))
+
+    def advantage(
+        self, action_spec_low: torch.Tensor, action_spec_high: torch.Tensor, hidden: list[int]
+    ) -> ActionValueMLP:
+        """A(s, a) reading ``in_keys + ["action"]``."""
+        encoder, width = self.encoder()
+        dim = action_spec_low.shape[-1]
+        return ActionValueMLP(
+            encoder, mlp(width + dim, 1, hidden), action_spec_low, action_spec_high
+        )

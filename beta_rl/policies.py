@@ -32,6 +32,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, TruncatedNormal
 
 from beta_rl.distributions import CLIP_MODES, BoundedNormal, ScaledBeta
 from beta_rl.errors import ConfigError
+from beta_rl.models import Chain
 
 __all__ = ["DISTS", "SIGMA_MODES", "BetaHead", "GaussianHead", "make_actor", "param_keys"]
 
@@ -157,7 +158,7 @@ def make_actor(
             if dist == "gaussian":
                 dist_kwargs = {**dist_kwargs, "clip": clip}
     module = TensorDictModule(
-        nn.Sequential(network, head),
+        Chain(network, head),
         in_keys=in_keys or ["observation"],
         out_keys=list(keys),
     )

@@ -13,8 +13,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
+from beta_rl.envs.offroad import GYM_ID as OFFROAD_ID
 from beta_rl.errors import ConfigError
 from beta_rl.loggers import LOGGERS, RunLogger
+from beta_rl.models import MODELS
 from beta_rl.policies import DISTS
 
 __all__ = ["resolve_device", "train", "validate"]
@@ -87,6 +89,13 @@ def validate(cfg: DictConfig) -> None:
     algo = _get(cfg, "algo.name")
     if algo not in ALGOS:
         raise ConfigError(f"algo.name={algo}; allowed: {', '.join(ALGOS)}")
+    if _get(cfg, "model.name") not in MODELS:
+        raise ConfigError(f"model={cfg.model.name}; allowed: {', '.join(MODELS)}")
+    if algo == "ac" and _get(cfg, "env.id") == OFFROAD_ID:
+        raise ConfigError(
+            "algo=ac with env=atv: the §4.1 actor-critic uses RBF features of a state vector and "
+            "cannot read the local map; allowed with env=atv: algo=trpo, algo=acer"
+        )
     if algo == "ac":
         _integer(cfg, "algo.num_envs", 1)
         _number(cfg, "algo.gamma", 0.0, 1.0)

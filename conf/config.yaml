@@ -2,8 +2,9 @@
 defaults:
   - algo: ac          # ac (thesis §4.1) | trpo (§4.2, on-policy) | acer (§4.2, off-policy)
   - dist: beta        # beta | gaussian | tanh_normal | truncated_normal
+  - model: mlp        # mlp | conv (the networks' observation input; env=atv picks conv)
   - env: pendulum     # pendulum | mountaincar | inverted_pendulum | inverted_double_pendulum |
-                      # humanoid | hopper | halfcheetah | walker2d | ant
+                      # humanoid | hopper | halfcheetah | walker2d | ant | atv
   - logger: wandb     # wandb (offline) | csv | tensorboard | none
   - _self_
 

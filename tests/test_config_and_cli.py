@@ -10,12 +10,13 @@ from beta_rl.train import validate
 from cli import group_options
 from tests.conftest import compose_config, run_cli
 
-GROUPS = ("algo", "dist", "env", "logger")
+GROUPS = ("algo", "dist", "env", "logger", "model")
 
 
 @pytest.mark.parametrize("override", [f"{g}={o}" for g in GROUPS for o in group_options(g)])
 def test_every_group_option_composes_and_validates(override):
-    cfg = compose_config(override)
+    # The default algo=ac reads a state vector; the ATV task needs a network that reads its map.
+    cfg = compose_config(override, *(["algo=acer"] if override == "env=atv" else []))
     group, option = override.split("=")
     assert cfg[group].get("name", cfg[group].get("backend")) == option
     validate(cfg)
@@ -70,7 +71,7 @@ def test_float_budgets_with_integral_values_are_accepted():
         ),
         (
             ["-m", "env=pendulum,moon"],
-            "env=moon is not an option; allowed: ant, halfcheetah, hopper, humanoid, "
+            "env=moon is not an option; allowed: ant, atv, halfcheetah, hopper, humanoid, "
             "inverted_double_pendulum, inverted_pendulum, mountaincar, pendulum, walker2d",
         ),
         (["total_frames=-1"], "total_frames=-1: must be an integer >= 1"),

@@ -5,7 +5,11 @@ Every task is a batch of ``num_envs`` copies in one process: a gymnasium ``SyncV
 overhead of the policy over many environments; the final observation of an episode stays in
 ``("next", "observation")`` so that a time-limit truncation can be bootstrapped.
 
-Transforms, in order: :class:`ClipAction` (the environment receives the action clipped to the
+The off-road task (``id: beta_rl/OffRoad-v0``, ``env=atv``) is a batched TorchRL environment of
+its own, :class:`~beta_rl.envs.offroad.OffRoadEnv`: ``num_envs`` vehicles simulated as tensors in
+one process (it clips actions and rejects NaN itself), with ``RewardSum`` and ``StepCounter``.
+
+Transforms of the gymnasium tasks, in order: :class:`ClipAction` (the environment receives the action clipped to the
 action spec: how §3.2's approach 1 is realised for every task, including MuJoCo), TorchRL's
 ``DoubleToFloat`` (MuJoCo observations are float64), ``RewardSum`` (``episode_reward``) and ``StepCounter`` (``step_count``).
 """
@@ -17,9 +21,10 @@ from functools import partial
 
 import gymnasium as gym
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torchrl.data import Bounded, TensorSpec
 from torchrl.envs import (
+    Compose,
     DoubleToFloat,
     EnvBase,
     GymWrapper,
@@ -29,13 +34,22 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from beta_rl.envs.offroad import GYM_ID as OFFROAD_ID
+from beta_rl.envs.offroad import OffRoadEnv
 from beta_rl.errors import ConfigError
 
 # Headless MuJoCo rendering (eval videos) needs EGL or OSMesa; GLFW, MuJoCo's default, needs a
 # display. A user's own MUJOCO_GL wins. It must be set before MuJoCo's renderer is imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-__all__ = ["ClipAction", "make_env", "max_episode_steps", "observation_samples"]
+__all__ = [
+    "ClipAction",
+    "OffRoadEnv",
+    "env_kwargs",
+    "make_env",
+    "max_episode_steps",
+    "observation_samples",
+]
 
 
 class ClipAction(Transform):
@@ -65,10 +79,20 @@ class ClipAction(Transform):
 
 def max_episode_steps(cfg: DictConfig) -> int:
     """The task's time limit (gymnasium's ``TimeLimit``), or ``env.kwargs.max_episode_steps``."""
-    limit = (cfg.get("kwargs") or {}).get("max_episode_steps") or gym.spec(cfg.id).max_episode_steps
+    limit = env_kwargs(cfg).get("max_episode_steps") or gym.spec(cfg.id).max_episode_steps
     if not limit:
         raise ConfigError(f"env.id={cfg.id} has no time limit; set env.kwargs.max_episode_steps")
     return int(limit)
+
+
+def env_kwargs(cfg: DictConfig) -> dict:
+    """``env.kwargs`` as plain Python containers (for gymnasium.make and OffRoadEnv)."""
+    kwargs = cfg.get("kwargs") or {}
+    return (
+        OmegaConf.to_container(kwargs, resolve=True)
+        if isinstance(kwargs, DictConfig)
+        else dict(kwargs)
+    )
 
 
 def _gym_factory(env_id: str, kwargs: dict) -> gym.Env:
@@ -89,7 +113,13 @@ def make_env(
     Returns:
         A ``TransformedEnv`` with ``batch_size=[num_envs]``.
     """
-    kwargs = dict(cfg.get("kwargs") or {})
+    kwargs = env_kwargs(cfg)
+    if cfg.id == OFFROAD_ID:
+        try:
+            base = OffRoadEnv(batch_size=[num_envs], device=device, seed=seed or 0, **kwargs)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"env.kwargs: {err}") from None
+        return TransformedEnv(base, Compose(RewardSum(), StepCounter()))
     try:
         gym.spec(cfg.id)
     except gym.error.Error as err:

@@ -33,7 +33,7 @@ from torchrl.objectives import SoftUpdate
 
 from beta_rl.checkpoint import restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps
-from beta_rl.models import ActionValueMLP, RunningNorm, mlp
+from beta_rl.models import Networks
 from beta_rl.objectives.acer import ACERLoss
 from beta_rl.policies import action_bounds
 from beta_rl.trainers.common import (
@@ -71,24 +71,23 @@ class _Window:
         self.replay_updates += int(replay)
 
 
-def build(cfg: DictConfig, obs_dim: int, action_spec):
-    """Actor, V and A networks sharing one ``RunningNorm``; tanh MLPs of ``algo.hidden``."""
+def build(cfg: DictConfig, observation_spec, action_spec):
+    """Actor, V and A networks: observation encoders (``model``) sharing one ``RunningNorm``, then
+    tanh MLPs of ``algo.hidden``."""
     hidden = list(cfg.algo.hidden)
-    norm = RunningNorm(obs_dim)
+    nets = Networks(cfg.model, observation_spec)
     action_dim = action_spec.shape[-1]
     actor = actor_from_config(
-        cfg.dist,
-        nn.Sequential(norm, mlp(obs_dim, 2 * action_dim, hidden, out_scale=0.01)),
-        action_spec,
+        cfg.dist, nets.trunk(2 * action_dim, hidden, out_scale=0.01), action_spec, nets.in_keys
     )
-    value = ValueOperator(nn.Sequential(norm, mlp(obs_dim, 1, hidden)), in_keys=["observation"])
+    value = ValueOperator(nets.trunk(1, hidden), in_keys=nets.in_keys)
     low, high = action_bounds(action_spec, cfg.dist.name)
     advantage = TensorDictModule(
-        ActionValueMLP(norm, mlp(obs_dim + action_dim, 1, hidden), low, high),
-        in_keys=["observation", "action"],
+        nets.advantage(low, high, hidden),
+        in_keys=[*nets.in_keys, "action"],
         out_keys=["advantage"],
     )
-    return actor, value, advantage, norm
+    return actor, value, advantage, nets.norm
 
 
 def _loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
@@ -134,8 +133,7 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
     if cfg.eval.video:
         check_rendering(cfg.env)
     probe = make_env(cfg.env, num_envs=1, seed=seed)
-    obs_dim = probe.observation_spec["observation"].shape[-1]
-    actor, value, advantage, norm = build(cfg, obs_dim, probe.action_spec_unbatched)
+    actor, value, advantage, norm = build(cfg, probe.observation_spec, probe.action_spec_unbatched)
     probe.close()
     loss = _loss(cfg, actor, value, advantage).to(device)
     average = SoftUpdate(loss, eps=float(algo.average_decay))

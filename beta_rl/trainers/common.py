@@ -18,7 +18,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-from beta_rl.envs import make_env
+from beta_rl.envs import env_kwargs, make_env
 from beta_rl.errors import ConfigError
 from beta_rl.policies import make_actor, param_keys
 
@@ -65,7 +65,9 @@ class Progress:
         self._bar.close()
 
 
-def actor_from_config(dist_cfg: DictConfig, network: torch.nn.Module, action_spec):
+def actor_from_config(
+    dist_cfg: DictConfig, network: torch.nn.Module, action_spec, in_keys: list[str] | None = None
+):
     """:func:`~beta_rl.policies.make_actor` with the options of a ``dist`` config group."""
     return make_actor(
         network,
@@ -73,6 +75,7 @@ def actor_from_config(dist_cfg: DictConfig, network: torch.nn.Module, action_spe
         dist_cfg.name,
         clip=dist_cfg.get("clip", "env"),
         sigma=dist_cfg.get("sigma", "softplus"),
+        in_keys=in_keys,
     )
 
 
@@ -156,7 +159,7 @@ def evaluate(env: EnvBase, actor, max_steps: int) -> float:
 
 
 def _render_env(env_cfg: DictConfig) -> gym.Env:
-    return gym.make(env_cfg.id, render_mode="rgb_array", **dict(env_cfg.get("kwargs") or {}))
+    return gym.make(env_cfg.id, render_mode="rgb_array", **env_kwargs(env_cfg))
 
 
 def check_rendering(env_cfg: DictConfig) -> None:
@@ -191,8 +194,12 @@ def record_video(
     device = next(actor.parameters()).device
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(max_steps):
+            entries = obs if isinstance(obs, dict) else {"observation": obs}
             td = TensorDict(
-                {"observation": torch.as_tensor(obs, dtype=torch.float32, device=device)}
+                {
+                    k: torch.as_tensor(v, dtype=torch.float32, device=device)
+                    for k, v in entries.items()
+                }
             )
             action = np.clip(actor(td)["action"].cpu().numpy(), low, high)
             obs, _, terminated, truncated, _ = env.step(action)

@@ -20,12 +20,11 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
-from torch import nn
 from torchrl.modules import ValueOperator
 
 from beta_rl.checkpoint import restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps
-from beta_rl.models import RunningNorm, mlp
+from beta_rl.models import Networks
 from beta_rl.objectives.trpo import TRPOLoss
 from beta_rl.trainers.common import (
     Progress,
@@ -42,18 +41,17 @@ from beta_rl.trainers.common import (
 __all__ = ["build", "train"]
 
 
-def build(cfg: DictConfig, obs_dim: int, action_spec):
-    """Actor and critic: ``RunningNorm`` (shared) → 64-64 tanh MLP → head / value."""
+def build(cfg: DictConfig, observation_spec, action_spec):
+    """Actor and critic: observation encoder (``model``; the ``RunningNorm`` shared) → 64-64 tanh
+    MLP → head / value."""
     hidden = list(cfg.algo.hidden)
-    norm = RunningNorm(obs_dim)
+    nets = Networks(cfg.model, observation_spec)
     action_dim = action_spec.shape[-1]
     actor = actor_from_config(
-        cfg.dist,
-        nn.Sequential(norm, mlp(obs_dim, 2 * action_dim, hidden, out_scale=0.01)),
-        action_spec,
+        cfg.dist, nets.trunk(2 * action_dim, hidden, out_scale=0.01), action_spec, nets.in_keys
     )
-    critic = ValueOperator(nn.Sequential(norm, mlp(obs_dim, 1, hidden)), in_keys=["observation"])
-    return actor, critic, norm
+    critic = ValueOperator(nets.trunk(1, hidden), in_keys=nets.in_keys)
+    return actor, critic, nets.norm
 
 
 def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
@@ -67,8 +65,7 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     if cfg.eval.video:
         check_rendering(cfg.env)
     probe = make_env(cfg.env, num_envs=1, seed=seed)
-    obs_dim = probe.observation_spec["observation"].shape[-1]
-    actor, critic, norm = build(cfg, obs_dim, probe.action_spec_unbatched)
+    actor, critic, norm = build(cfg, probe.observation_spec, probe.action_spec_unbatched)
     probe.close()
     loss = TRPOLoss(
         actor,

@@ -1,0 +1,80 @@
+"""Throughput of the off-road task: the batched TorchRL env against the gymnasium version.
+
+Prints vehicle-steps per second of ``OffRoadEnv`` (``step_and_maybe_reset`` with random actions:
+the physics, the rewards, the per-vehicle resets with new procedural maps, and the local-map
+extraction) at several batch sizes, and of ``gymnasium.make("beta_rl/OffRoad-v0")`` stepped one
+vehicle at a time. Target (issue 5): at least 200,000 vehicle-steps/s at B = 1024 on 2 CPU cores.
+
+    python benchmarks/offroad_throughput.py [--batch 1024] [--seconds 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import gymnasium as gym
+import torch
+
+from beta_rl.envs.offroad import GYM_ID, OffRoadEnv
+
+
+def batched_rate(batch: int, seconds: float, device: str) -> tuple[float, float]:
+    """(vehicle-steps/s, episodes ended per step) of ``OffRoadEnv`` over about ``seconds``."""
+    env = OffRoadEnv(batch_size=[batch], device=device, seed=0)
+    td = env.reset()
+    gen = torch.Generator(device=device).manual_seed(0)
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    for _ in range(5):  # warm-up
+        td["action"] = low + (high - low) * torch.rand(low.shape, generator=gen, device=device)
+        _, td = env.step_and_maybe_reset(td)
+    steps, ended, start = 0, 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        td["action"] = low + (high - low) * torch.rand(low.shape, generator=gen, device=device)
+        out, td = env.step_and_maybe_reset(td)
+        ended += int(out["next", "done"].sum())
+        steps += 1
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    elapsed = time.perf_counter() - start
+    return steps * batch / elapsed, ended / steps
+
+
+def gym_rate(seconds: float) -> float:
+    """Steps/s of the one-vehicle gymnasium env with random actions."""
+    env = gym.make(GYM_ID)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+        steps += 1
+    return steps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, nargs="+", default=[64, 256, 1024, 4096])
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    print(
+        f"# {platform.node()} · {os.cpu_count()} CPU cores · torch {torch.__version__} · "
+        f"{torch.get_num_threads()} threads · device {args.device}"
+    )
+    one = gym_rate(args.seconds)
+    print(f"gymnasium {GYM_ID}, one vehicle at a time: {one:,.0f} steps/s")
+    for b in args.batch:
+        rate, ended = batched_rate(b, args.seconds, args.device)
+        print(
+            f"OffRoadEnv B={b:>5}: {rate:>10,.0f} vehicle-steps/s  ({rate / one:5.1f}× gymnasium; "
+            f"{ended:.1f} episodes reset per step)"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,574 @@
+"""The off-road ATV driving task (thesis §4.3): a batch of vehicles simulated as tensors.
+
+Each vehicle drives on its own 20 m × 20 m traversability map (a 40 × 40 grid of 0.5 m cells).
+An action is (steering angle in rad, forward-speed command in m/s), bounded by [−30°, +30°] and
+[6, 40] km/h and held for 0.2 s (5 Hz). Within that control period, 8 sub-steps of 0.025 s:
+bicycle kinematics turn the steering into a yaw-rate command, the identified linear model of a real
+ATV (:mod:`beta_rl.envs.vehicle`) turns the commands into body velocities, and a unicycle model
+integrates the pose. Actions outside the bounds are clipped to the physical limits (so a policy's
+stored action may lie outside them, §3.2's approach 1); a NaN action raises ``ValueError``.
+
+Observation:
+
+* ``observation``: 6 numbers of order 1, (x / 10 m − 1, y / 10 m − 1, θ / π, v_slide / v_max,
+  v_forward / v_max, ω / π rad/s), with v_max the speed bound (40 km/h);
+* ``local_map``: ``[1, 20, 20]``, the terrain in front of the vehicle rotated into its frame (0.5 m
+  pixels, 10 m ahead and 5 m to either side; the vehicle at the bottom centre facing up, its left
+  on the image's left), sampled bilinearly; the worst traversability outside the map.
+
+Reward, per sub-step: the distance travelled × the traversability at the sub-step's midpoint
+(bilinear), minus ``low_speed_penalty · exp(−low_speed_decay · speed)`` and
+``accel_penalty · |Δv_forward| / dt``. Leaving the map terminates the episode and costs
+``exit_penalty``; ``max_episode_steps`` commands (100: 20 s) truncate it.
+
+:class:`OffRoadEnv` is the batched TorchRL environment (``batch_size=[B]``, any device, per-vehicle
+resets); :class:`OffRoadGymEnv` is the one-vehicle gymnasium version, registered as
+``beta_rl/OffRoad-v0`` when :mod:`beta_rl` is imported (``gymnasium.make("beta_rl:beta_rl/OffRoad-v0")``
+imports it first). Both run the same :class:`OffRoadSim`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import fields
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from beta_rl.envs.terrain import (
+    TerrainConfig,
+    load_map,
+    padded,
+    procedural_maps,
+    sample_grid,
+    sample_points,
+)
+from beta_rl.envs.vehicle import VehicleModel
+
+__all__ = ["GYM_ID", "OffRoadEnv", "OffRoadGymEnv", "OffRoadSim", "render_frame"]
+
+GYM_ID = "beta_rl/OffRoad-v0"
+_KMH = 1 / 3.6
+
+
+class OffRoadSim:
+    """The simulation shared by the TorchRL and gymnasium environments.
+
+    Every keyword is a constant of ``conf/env/atv.yaml`` (see the comments there); ``terrain`` holds
+    the fields of :class:`~beta_rl.envs.terrain.TerrainConfig`.
+
+    Args:
+        num_vehicles: the batch size B.
+        device: where every tensor lives.
+        map: ``None`` for a new procedural map per episode, or a fixed map (a bundled name or a
+            ``.npy`` / ``.png`` path, :func:`~beta_rl.envs.terrain.load_map`).
+        map_bank: with procedural maps, draw each episode's map from a bank of this many maps
+            (generated from the seed) under one of the square's 8 rotations and reflections;
+            0 generates a fresh map at every reset. Generating a map costs about 0.1 ms, which
+            at B = 1024 with random actions (70 resets per step) would dominate the step.
+    """
+
+    def __init__(
+        self,
+        num_vehicles: int = 1,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+        *,
+        map: str | None = None,  # noqa: A002 (the config key)
+        map_bank: int = 1024,
+        max_episode_steps: int = 100,
+        substeps: int = 8,
+        substep_dt: float = 0.025,
+        max_steer_deg: float = 30.0,
+        min_speed_kmh: float = 6.0,
+        max_speed_kmh: float = 40.0,
+        wheelbase: float = 2.0,
+        drift: bool = False,
+        process_noise: float = 0.02,
+        low_speed_penalty: float = 0.02,
+        low_speed_decay: float = 1.0,
+        accel_penalty: float = 0.0005,
+        exit_penalty: float = 5.0,
+        start_margin: float = 3.0,
+        view_cells: int = 20,
+        terrain: Mapping[str, Any] | None = None,
+    ) -> None:
+        if num_vehicles < 1:
+            raise ValueError(f"num_vehicles={num_vehicles}: must be >= 1")
+        if not 0 < min_speed_kmh < max_speed_kmh or not 0 < max_steer_deg < 90:
+            raise ValueError(
+                f"speeds [{min_speed_kmh}, {max_speed_kmh}] km/h, steering {max_steer_deg}°: need "
+                "0 < min < max and 0 < steering < 90"
+            )
+        if map_bank < 0:
+            raise ValueError(f"map_bank={map_bank}: must be >= 0")
+        if max_episode_steps < 1 or substep_dt <= 0 or process_noise < 0 or view_cells < 1:
+            raise ValueError(
+                f"max_episode_steps={max_episode_steps}, substep_dt={substep_dt}, "
+                f"process_noise={process_noise}, view_cells={view_cells}: need >= 1, > 0, >= 0, >= 1"
+            )
+        known = {f.name for f in fields(TerrainConfig)}
+        unknown = set(terrain or {}) - known
+        if unknown:
+            raise ValueError(f"terrain keys {sorted(unknown)}; allowed: {', '.join(sorted(known))}")
+        tkw = {
+            k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in (terrain or {}).items()
+        }
+        self.terrain = TerrainConfig(**tkw)
+        self.n = num_vehicles
+        self.device = torch.device(device)
+        self.max_episode_steps = int(max_episode_steps)
+        self.substeps, self.dt = int(substeps), float(substep_dt)
+        self.max_steer = math.radians(max_steer_deg)
+        self.min_speed, self.max_speed = min_speed_kmh * _KMH, max_speed_kmh * _KMH
+        self.model = VehicleModel(self.substeps, drift, wheelbase, self.device)
+        self.noise = float(process_noise)
+        self.low_speed_penalty, self.low_speed_decay = (
+            float(low_speed_penalty),
+            float(low_speed_decay),
+        )
+        self.accel_penalty, self.exit_penalty = float(accel_penalty), float(exit_penalty)
+        self.start_margin = float(start_margin)
+        self.size = self.terrain.size
+        self.worst = self.terrain.obstacle_value
+        self.gen = torch.Generator(device=self.device)
+        self.map_bank = int(map_bank)
+        self._bank: torch.Tensor | None = None
+        self.fixed_map = None if map is None else load_map(str(map), self.terrain).to(self.device)
+        # The local map's sample points in the vehicle frame: forward f (rows, top = farthest),
+        # left l (columns, left = positive), at the centres of 0.5 m pixels.
+        res = self.terrain.cell_size
+        idx = torch.arange(view_cells, device=self.device, dtype=torch.float32)
+        fwd = (view_cells - 1 - idx + 0.5) * res
+        left = ((view_cells - 1) / 2 - idx) * res
+        f, lft = torch.meshgrid(fwd, left, indexing="ij")  # [V, V]
+        f, lft = f.reshape(-1), lft.reshape(-1)
+        one, zero = torch.ones_like(f), torch.zeros_like(f)
+        # Rows multiplying (cos θ, sin θ, x, y): a view point (f, l) lies at
+        # (x + f·c − l·s, y + f·s + l·c); columns interleave (x, y) per point.
+        view = torch.stack(
+            [
+                torch.stack([f, lft], -1),
+                torch.stack([-lft, f], -1),
+                torch.stack([one, zero], -1),
+                torch.stack([zero, one], -1),
+            ]
+        )  # [4, P, 2]
+        scale = 2.0 / (self.terrain.size + 2 * self.terrain.cell_size)  # grid units per metre
+        self._view = view.reshape(4, -1) * scale
+        self._view_offset = self.terrain.cell_size * scale - 1.0  # grid units of the origin
+        self.view_cells = view_cells
+        # Headings tried at a reset (the one with the best traversability ahead is taken).
+        self._ray_angles = torch.arange(16, device=self.device) * (2 * math.pi / 16)
+        self._ray_dist = torch.linspace(0.5, 3.0, 6, device=self.device)
+        cells = self.terrain.cells
+        z = torch.zeros
+        # Flat-index permutations of the 8 symmetries of a square grid (the dihedral group).
+        grid = torch.arange(cells * cells, device=self.device).view(cells, cells)
+        perms = [torch.rot90(g, r) for g in (grid, grid.T) for r in range(4)]
+        self._symmetries = torch.stack([p.reshape(-1) for p in perms])  # [8, cells²]
+        centres = (torch.arange(cells, device=self.device) + 0.5) * self.terrain.cell_size
+        inner = (centres >= start_margin) & (centres <= self.terrain.size - start_margin)
+        self._start_cells = (inner.view(-1, 1) & inner.view(1, -1)).reshape(-1)  # [cells²]
+        if not self._start_cells.any():
+            raise ValueError(f"start_margin={start_margin} m leaves no cell to start from")
+        self.maps = (
+            self.fixed_map.expand(self.n, -1, -1).clone()
+            if self.fixed_map is not None
+            else torch.full((self.n, cells, cells), self.worst, device=self.device)
+        )
+        self._grid = padded(self.maps, self.worst)  # what sample_points reads
+        self.pos = z(self.n, 2, device=self.device)
+        self.heading = z(self.n, device=self.device)
+        self.hidden = z(self.n, 4, device=self.device)
+        self.velocity = z(self.n, 3, device=self.device)
+        self.steps = z(self.n, dtype=torch.long, device=self.device)
+        self.seed(seed)
+
+    # -- bounds ----------------------------------------------------------------------------------
+    @property
+    def action_low(self) -> torch.Tensor:
+        return torch.tensor([-self.max_steer, self.min_speed], device=self.device)
+
+    @property
+    def action_high(self) -> torch.Tensor:
+        return torch.tensor([self.max_steer, self.max_speed], device=self.device)
+
+    def seed(self, seed: int) -> None:
+        """Seed the maps, the starts and the process noise; a procedural map bank is drawn anew."""
+        self.gen.manual_seed(int(seed))
+        if self.fixed_map is None and self.map_bank > 0:
+            self._bank = procedural_maps(self.map_bank, self.gen, self.terrain).view(
+                self.map_bank, -1
+            )
+
+    def _new_maps(self, k: int) -> torch.Tensor:
+        if self._bank is None:
+            return procedural_maps(k, self.gen, self.terrain)
+        pick = torch.randint(self.map_bank, (k, 1), generator=self.gen, device=self.device)
+        sym = torch.randint(8, (k,), generator=self.gen, device=self.device)
+        cells = self.terrain.cells
+        flat = pick * cells * cells + self._symmetries[sym]  # one gather from the whole bank
+        return self._bank.view(-1)[flat].view(k, cells, cells)
+
+    # -- reset -----------------------------------------------------------------------------------
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Reset the vehicles where ``mask`` [B] is true (all when ``None``): a new map (unless it
+        is fixed), a start on a trail heading along it, at rest."""
+        idx = (
+            torch.arange(self.n, device=self.device) if mask is None else mask.nonzero().squeeze(-1)
+        )
+        k = idx.numel()
+        if k == 0:
+            return
+        cells, cell = self.terrain.cells, self.terrain.cell_size
+        if self.fixed_map is None:
+            maps = self._new_maps(k)
+            grid_in = padded(maps, self.worst)
+            self.maps.index_copy_(0, idx, maps)
+            self._grid.index_copy_(0, idx, grid_in)
+        else:
+            maps, grid_in = self.maps[:k], self._grid[:k]  # every row holds the same map
+        # Start: a uniform draw among the map's best cells at least start_margin from the edges.
+        flat = maps.reshape(k, -1).masked_fill(~self._start_cells, -math.inf)
+        best = flat.amax(-1, keepdim=True)
+        tol = 0.05 * (self.terrain.trail_value - self.worst)
+        cdf = (flat >= best - tol).float().cumsum(-1)
+        u = torch.rand(k, 1, generator=self.gen, device=self.device) * cdf[:, -1:]
+        cell_idx = torch.searchsorted(cdf, u, right=True).squeeze(-1).clamp(max=cdf.shape[-1] - 1)
+        jitter = (torch.rand(k, 2, generator=self.gen, device=self.device) - 0.5) * cell
+        pos = (torch.stack([cell_idx % cells, cell_idx // cells], -1) + 0.5) * cell + jitter
+        # Heading: the direction whose next 3 m is the most traversable (random among ties).
+        ang = self._ray_angles
+        ray = torch.stack([ang.cos(), ang.sin()], -1)  # [16, 2]
+        pts = pos.view(k, 1, 1, 2) + ray.view(1, 16, 1, 2) * self._ray_dist.view(1, 1, -1, 1)
+        score = sample_points(grid_in, pts, self.size).mean(-1)
+        score = score + 1e-3 * torch.rand(k, 16, generator=self.gen, device=self.device)
+        self.pos[idx] = pos
+        self.heading[idx] = ang[score.argmax(-1)]
+        self.hidden[idx] = 0.0
+        self.velocity[idx] = 0.0
+        self.steps[idx] = 0
+
+    # -- step ------------------------------------------------------------------------------------
+    def step(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Hold each vehicle's action [B, 2] for one control period.
+
+        Returns:
+            ``(reward [B], terminated [B], truncated [B])``.
+        """
+        if torch.isnan(action).any():
+            raise ValueError(
+                "OffRoad: NaN in the action; allowed: finite (steering rad, speed m/s) pairs"
+            )
+        action = action.to(self.device, torch.float32).reshape(self.n, 2)
+        steer = action[:, 0].clamp(-self.max_steer, self.max_steer)
+        speed = action[:, 1].clamp(self.min_speed, self.max_speed)
+        vel, hidden = self.model.rollout(self.hidden, self.model.commands(steer, speed))
+        v = vel[:, :-1]  # [B, K, 3] the velocity during each sub-step
+        if self.noise > 0:  # multiplicative, drawn per vehicle and command
+            noise = torch.randn(self.n, 1, 3, generator=self.gen, device=self.device)
+            v = v * (1 + self.noise * noise)
+        slide, forward, omega = v.unbind(-1)
+        dt = self.dt
+        turned = torch.cumsum(omega, -1) * dt
+        mid_heading = self.heading.unsqueeze(-1) + turned - omega * (dt / 2)
+        cos, sin = mid_heading.cos(), mid_heading.sin()
+        step_xy = torch.stack([forward * cos - slide * sin, forward * sin + slide * cos], -1) * dt
+        ends = self.pos.unsqueeze(1) + torch.cumsum(step_xy, 1)  # [B, K, 2]
+        mids = ends - step_xy / 2
+        inside = ((ends >= 0) & (ends <= self.size)).all(-1)  # [B, K]
+        # A sub-step counts while the vehicle was inside at its start.
+        alive = torch.cat([torch.ones_like(inside[:, :1]), inside[:, :-1]], 1).cumprod(-1)
+        speed_now = torch.hypot(forward, slide)
+        travel = speed_now * dt * sample_points(self._grid, mids, self.size)
+        prev_fwd = torch.cat([self.velocity[:, 1:2], forward[:, :-1]], 1)
+        penalty = self.low_speed_penalty * torch.exp(-self.low_speed_decay * speed_now)
+        penalty = penalty + self.accel_penalty * (forward - prev_fwd).abs() / dt
+        terminated = ~inside.all(-1)
+        reward = ((travel - penalty) * alive).sum(-1) - self.exit_penalty * terminated
+        self.pos = ends[:, -1]
+        self.heading = (
+            torch.remainder(self.heading + turned[:, -1] + math.pi, 2 * math.pi) - math.pi
+        )
+        self.hidden = hidden
+        self.velocity = vel[:, -1]
+        self.steps = self.steps + 1
+        truncated = (self.steps >= self.max_episode_steps) & ~terminated
+        return reward, terminated, truncated
+
+    # -- observation -----------------------------------------------------------------------------
+    def state(self, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """The 6 vehicle-state numbers, scaled to order 1, [B, 6] (or of the vehicles ``idx``)."""
+        pos, heading, vel = self.pos, self.heading, self.velocity
+        if idx is not None:
+            pos, heading, vel = pos[idx], heading[idx], vel[idx]
+        half = self.size / 2
+        return torch.cat(
+            [
+                pos / half - 1,
+                (heading / math.pi).unsqueeze(-1),
+                vel[:, :2] / self.max_speed,
+                vel[:, 2:] / math.pi,
+            ],
+            -1,
+        )
+
+    def local_map(self, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """The terrain ahead in the vehicle frame, [B, 1, V, V] (or of the vehicles ``idx``)."""
+        pos, heading, grid_in = self.pos, self.heading, self._grid
+        if idx is not None:
+            pos, heading, grid_in = pos[idx], heading[idx], grid_in[idx]
+        pose = torch.cat([heading.cos().unsqueeze(-1), heading.sin().unsqueeze(-1), pos], -1)
+        v = self.view_cells
+        grid = (pose @ self._view).add_(self._view_offset).view(-1, v, v, 2)
+        return sample_grid(grid_in, grid).unsqueeze(1)
+
+
+def _sim_kwargs(params: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in params.items()}
+
+
+class OffRoadEnv(EnvBase):
+    """The batched off-road task as a TorchRL environment (``batch_size=[B]``, any device).
+
+    Args:
+        batch_size: ``[B]``, the number of vehicles.
+        device: where the simulation and the TensorDicts live.
+        seed: seeds the maps, starts and process noise (``set_seed`` later re-seeds).
+        **params: the constants of ``conf/env/atv.yaml``'s ``kwargs`` (:class:`OffRoadSim`).
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        batch_size: int | tuple[int, ...] | torch.Size = (1,),
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        **params: Any,
+    ) -> None:
+        batch_size = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
+        if len(batch_size) != 1:
+            raise ValueError(f"batch_size={list(batch_size)}: OffRoadEnv takes one dimension [B]")
+        super().__init__(device=device, batch_size=batch_size)
+        self._last: dict[str, torch.Tensor] | None = None
+        self.sim = OffRoadSim(
+            batch_size[0], self.device, 0 if seed is None else seed, **_sim_kwargs(params)
+        )
+        sim, bs, v = self.sim, batch_size, self.sim.view_cells
+        t = sim.terrain
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*bs, 6), dtype=torch.float32, device=self.device),
+            local_map=Bounded(
+                low=t.obstacle_value,
+                high=t.trail_value,
+                shape=(*bs, 1, v, v),
+                dtype=torch.float32,
+                device=self.device,
+            ),
+            shape=bs,
+            device=self.device,
+        )
+        self.action_spec = Bounded(
+            low=sim.action_low.expand(*bs, 2),
+            high=sim.action_high.expand(*bs, 2),
+            shape=(*bs, 2),
+            dtype=torch.float32,
+            device=self.device,
+        )
+        self.reward_spec = Unbounded(shape=(*bs, 1), dtype=torch.float32, device=self.device)
+        flag = dict(n=2, shape=(*bs, 1), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(**flag),
+            terminated=Categorical(**flag),
+            truncated=Categorical(**flag),
+            shape=bs,
+            device=self.device,
+        )
+
+    def _observation(self) -> dict[str, torch.Tensor]:
+        self._last = {"observation": self.sim.state(), "local_map": self.sim.local_map()}
+        return self._last
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():  # noqa: SIM118 (a TensorDict has no `in`)
+            mask = tensordict.get("_reset").reshape(self.batch_size)
+        self.sim.reset(mask)
+        if mask is None or getattr(self, "_last", None) is None:
+            obs = self._observation()
+        else:
+            # A partial reset: TorchRL keeps the other vehicles' entries from its own tensordict
+            # (``_update_during_reset`` takes only the reset rows), so only those are computed.
+            idx = mask.nonzero().squeeze(-1)
+            obs = {k: torch.empty_like(v) for k, v in self._last.items()}
+            obs["observation"][idx] = self.sim.state(idx)
+            obs["local_map"][idx] = self.sim.local_map(idx)
+        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {**obs, "done": false, "terminated": false.clone(), "truncated": false.clone()},
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        reward, terminated, truncated = self.sim.step(tensordict.get("action"))
+        terminated, truncated = terminated.unsqueeze(-1), truncated.unsqueeze(-1)
+        return TensorDict(
+            {
+                **self._observation(),
+                "reward": reward.unsqueeze(-1),
+                "done": terminated | truncated,
+                "terminated": terminated,
+                "truncated": truncated,
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.sim.seed(0 if seed is None else seed)
+
+
+_COLOURS = np.array([[46, 34, 24], [150, 122, 82], [228, 226, 188]], dtype=np.float64)
+
+
+def render_frame(
+    terrain: np.ndarray,
+    size: float,
+    low: float,
+    high: float,
+    path: np.ndarray,
+    pose: tuple[float, float, float],
+    scale: int = 8,
+) -> np.ndarray:
+    """An RGB picture (north up): the terrain (dark: obstacles, light: trails), the path driven so
+    far (blue) and the vehicle (red, pointing along its heading).
+
+    Args:
+        terrain: the map ``[rows, cols]`` (row 0 = south).
+        size: the map's side in m.
+        low, high: the worst and best traversability (the colour scale).
+        path: past positions ``[T, 2]`` in m.
+        pose: the vehicle's (x, y, θ).
+        scale: pixels per cell.
+    """
+    from PIL import Image, ImageDraw
+
+    t = np.clip((terrain - low) / (high - low), 0, 1)[::-1]  # north up
+    lo = np.clip(t * 2, 0, 1)[..., None]
+    hi = np.clip(t * 2 - 1, 0, 1)[..., None]
+    rgb = np.where(
+        t[..., None] < 0.5,
+        _COLOURS[0] + lo * (_COLOURS[1] - _COLOURS[0]),
+        _COLOURS[1] + hi * (_COLOURS[2] - _COLOURS[1]),
+    )
+    rgb = np.kron(rgb, np.ones((scale, scale, 1))).astype(np.uint8)
+    image = Image.fromarray(rgb)
+    draw = ImageDraw.Draw(image)
+    px = rgb.shape[0] / size
+
+    def to_px(x: float, y: float) -> tuple[float, float]:
+        return x * px, rgb.shape[0] - y * px
+
+    if len(path) > 1:
+        draw.line([to_px(*p) for p in path], fill=(40, 90, 220), width=max(1, scale // 3))
+    x, y, th = pose
+    length, width = 1.2, 0.8  # a 1.2 m × 0.8 m arrowhead
+    tip = (x + length * math.cos(th), y + length * math.sin(th))
+    back_l = (
+        x - 0.4 * math.cos(th) - width / 2 * math.sin(th),
+        y - 0.4 * math.sin(th) + width / 2 * math.cos(th),
+    )
+    back_r = (
+        x - 0.4 * math.cos(th) + width / 2 * math.sin(th),
+        y - 0.4 * math.sin(th) - width / 2 * math.cos(th),
+    )
+    draw.polygon([to_px(*tip), to_px(*back_l), to_px(*back_r)], fill=(220, 30, 30))
+    return np.asarray(image)
+
+
+class OffRoadGymEnv(gym.Env):
+    """One vehicle of the off-road task as a gymnasium environment (``beta_rl/OffRoad-v0``).
+
+    Observations are a ``Dict`` of ``observation`` (6,) and ``local_map`` (1, 20, 20), float32;
+    actions a ``Box`` of (steering rad, speed m/s). Registered with ``max_episode_steps=100``, so
+    gymnasium's ``TimeLimit`` truncates; leaving the map terminates. ``render_mode="rgb_array"``
+    draws the map, the path driven in this episode and the vehicle.
+
+    Args:
+        render_mode: ``None`` or ``"rgb_array"``.
+        **params: the constants of ``conf/env/atv.yaml``'s ``kwargs`` (:class:`OffRoadSim`).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+
+    def __init__(self, render_mode: str | None = None, **params: Any) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r}; allowed: None, 'rgb_array'")
+        params = _sim_kwargs(params)
+        params.setdefault("max_episode_steps", 10**9)  # TimeLimit truncates
+        self.sim = OffRoadSim(1, "cpu", **params)
+        self.render_mode = render_mode
+        t, v = self.sim.terrain, self.sim.view_cells
+        self.observation_space = gym.spaces.Dict(
+            {
+                "observation": gym.spaces.Box(-np.inf, np.inf, (6,), np.float32),
+                "local_map": gym.spaces.Box(t.obstacle_value, t.trail_value, (1, v, v), np.float32),
+            }
+        )
+        self.action_space = gym.spaces.Box(
+            self.sim.action_low.numpy(), self.sim.action_high.numpy(), dtype=np.float32
+        )
+        self._path: list[np.ndarray] = []
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {
+            "observation": self.sim.state()[0].numpy().astype(np.float32),
+            "local_map": self.sim.local_map()[0].numpy().astype(np.float32),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.sim.seed(seed)
+        elif not getattr(self, "_seeded", False):
+            self.sim.seed(int(self.np_random.integers(2**31)))
+        self._seeded = True
+        self.sim.reset()
+        self._path = [self.sim.pos[0].numpy().copy()]
+        return self._obs(), {}
+
+    def step(self, action):
+        reward, terminated, truncated = self.sim.step(
+            torch.as_tensor(np.asarray(action), dtype=torch.float32)
+        )
+        self._path.append(self.sim.pos[0].numpy().copy())
+        return self._obs(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), {}
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        sim = self.sim
+        pose = (float(sim.pos[0, 0]), float(sim.pos[0, 1]), float(sim.heading[0]))
+        return render_frame(
+            sim.maps[0].numpy(),
+            sim.size,
+            sim.worst,
+            sim.terrain.trail_value,
+            np.array(self._path),
+            pose,
+        )
+
+
+def register() -> None:
+    """Register ``beta_rl/OffRoad-v0`` with gymnasium (idempotent)."""
+    if GYM_ID not in gym.registry:
+        gym.register(GYM_ID, entry_point=f"{__name__}:OffRoadGymEnv", max_episode_steps=100)
