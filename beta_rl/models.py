@@ -179,7 +179,23 @@ class ActionValueMLP(nn.Module):
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         *obs, action = inputs
         a = (action - self.center) / self.half_range
-        return self.net(torch.cat([self.encoder(*obs), a], dim=-1))
+        # ACER asks A(s, uᵢ) for several actions per state, the observations broadcast over the
+        # samples as stride-0 views (TensorDict.expand): encode each state once, not per sample.
+        lead = _broadcast_dims(obs)
+        features = self.encoder(*(x[(0,) * lead] for x in obs))
+        features = features.expand(*a.shape[:-1], features.shape[-1])
+        return self.net(torch.cat([features, a], dim=-1))
+
+
+def _broadcast_dims(tensors: Sequence[torch.Tensor]) -> int:
+    """How many leading dimensions every tensor holds as a stride-0 (expanded) view."""
+    lead = min(x.dim() for x in tensors)
+    for x in tensors:
+        k = 0
+        while k < lead and x.stride(k) == 0 and x.shape[k] > 1:
+            k += 1
+        lead = min(lead, k)
+    return lead
 
 
 class ConvEncoder(nn.Module):

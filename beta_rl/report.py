@@ -1,8 +1,13 @@
 """Figures and tables from runs' ``metrics.csv`` files.
 
 ``python -m beta_rl.report SWEEP_DIR`` groups the finished runs of a sweep by their overrides
-(seed aside), draws one panel per environment with mean ± 1 std over seeds against frames, and
-writes ``report.png`` and ``report.md`` (final return, mean ± std, per group) into SWEEP_DIR.
+(seed aside), draws one panel per environment (or per value of ``--panel KEY``, e.g.
+``replay_ratio``) with mean ± 1 std over seeds against frames, and writes ``report.png`` and
+``report.md`` (final return, mean ± std, per group) into SWEEP_DIR.
+
+``python -m beta_rl.report --rollouts OUT.png RUN_DIR...`` draws, for each run of the off-road
+task, deterministic episodes of its last checkpoint's policy on the same procedural maps (one row
+per run): the terrain, the path driven and the vehicle at the end.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from omegaconf import OmegaConf
 
 from beta_rl.loggers import read_metrics
 
-__all__ = ["aggregate", "find_runs", "plot_learning_curve", "report"]
+__all__ = ["aggregate", "atv_rollouts", "find_runs", "plot_learning_curve", "report"]
 
 
 def plot_learning_curve(run_dir: str | Path, title: str = "") -> Path:
@@ -67,12 +72,13 @@ def aggregate(
     return grid, values.mean(0), values.std(0)
 
 
-def find_runs(sweep_dir: str | Path) -> dict[str, dict[str, list[Path]]]:
-    """Finished runs under ``sweep_dir`` as ``{env: {group label: [run dirs]}}``.
+def find_runs(sweep_dir: str | Path, panel: str = "env") -> dict[str, dict[str, list[Path]]]:
+    """Finished runs under ``sweep_dir`` as ``{panel value: {group label: [run dirs]}}``.
 
     A run is finished when it has written ``learning_curve.png`` (the last thing a run does);
-    others are skipped with a line on stderr. The label is the run's overrides minus ``seed``,
-    ``env`` and every override all runs of that env share.
+    others are skipped with a line on stderr. ``panel`` is ``env`` (the task's name) or an
+    override key shared by the sweep (e.g. ``replay_ratio``). The label is the run's overrides
+    minus ``seed``, the panel key and every override all runs of that panel share.
     """
     runs = []
     for overrides_file in sorted(Path(sweep_dir).glob("**/.hydra/overrides.yaml")):
@@ -81,8 +87,13 @@ def find_runs(sweep_dir: str | Path) -> dict[str, dict[str, list[Path]]]:
             print(f"beta-rl-report: skipping unfinished run {run}", file=sys.stderr)
             continue
         overrides = dict(o.split("=", 1) for o in OmegaConf.load(overrides_file))
-        env = OmegaConf.load(run / ".hydra" / "config.yaml").env.name
-        runs.append((run, env, overrides))
+        if panel == "env":
+            key = OmegaConf.load(run / ".hydra" / "config.yaml").env.name
+        elif panel in overrides:
+            key = f"{panel}={overrides[panel]}"
+        else:
+            raise KeyError(f"--panel {panel}: not an override of {run}")
+        runs.append((run, key, overrides))
     by_env: dict[str, list[tuple[Path, dict[str, str]]]] = defaultdict(list)
     for run, env, overrides in runs:
         by_env[env].append((run, overrides))
@@ -94,22 +105,28 @@ def find_runs(sweep_dir: str | Path) -> dict[str, dict[str, list[Path]]]:
             label = " ".join(
                 f"{k}={v}"
                 for k, v in overrides.items()
-                if k not in ("seed", "env") and (k, v) not in shared
+                if k not in ("seed", "env", panel) and (k, v) not in shared
             )
             groups[env][label or "runs"].append(run)
         groups[env] = dict(groups[env])
     return groups
 
 
-def report(sweep_dir: str | Path, metric: str = "eval/return") -> tuple[Path, Path]:
-    """Write ``report.png`` (one panel per env, mean ± 1 std over seeds) and ``report.md``."""
+def report(
+    sweep_dir: str | Path, metric: str = "eval/return", panel: str = "env"
+) -> tuple[Path, Path]:
+    """Write ``report.png`` (one panel per env or ``panel`` value, mean ± 1 std over seeds) and
+    ``report.md``."""
     sweep_dir = Path(sweep_dir)
-    groups = find_runs(sweep_dir)
+    groups = find_runs(sweep_dir, panel)
     if not groups:
         raise FileNotFoundError(f"no finished runs under {sweep_dir}")
     fig = Figure(figsize=(5.5 * len(groups), 3.8), dpi=100)
     axes = fig.subplots(1, len(groups), squeeze=False)
-    lines = [f"| env | group | seeds | final {metric} (mean ± std) |", "| --- | --- | --- | --- |"]
+    lines = [
+        f"| {panel} | group | seeds | final {metric} (mean ± std) |",
+        "| --- | --- | --- | --- |",
+    ]
     for ax, (env, by_label) in zip(axes[0], sorted(groups.items()), strict=True):
         for label, dirs in sorted(by_label.items()):
             x, mean, std = aggregate(dirs, metric)
@@ -131,13 +148,86 @@ def report(sweep_dir: str | Path, metric: str = "eval/return") -> tuple[Path, Pa
     return png, md
 
 
+def atv_rollouts(
+    run_dirs: Sequence[str | Path], out: str | Path, episodes: int = 3, seed: int = 123
+) -> Path:
+    """One row per run of the off-road task, one column per episode: a deterministic episode
+    (mean action) of the policy in ``RUN_DIR/checkpoints/last.pt`` on procedural maps seeded
+    ``seed, seed + 1, ...`` (the same maps for every run), drawn at its end with the path driven.
+    The return of each episode is written in the figure."""
+    import gymnasium as gym
+    import torch
+    from tensordict import TensorDict
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    from beta_rl.checkpoint import load_checkpoint
+    from beta_rl.envs import env_kwargs, make_env
+    from beta_rl.envs.offroad import GYM_ID
+
+    fig = Figure(figsize=(2.6 * episodes, 2.9 * len(run_dirs)), dpi=100)
+    axes = fig.subplots(len(run_dirs), episodes, squeeze=False)
+    for row, run in zip(axes, run_dirs, strict=True):
+        state = load_checkpoint(Path(run) / "checkpoints" / "last.pt")
+        cfg = OmegaConf.create(state["config"])
+        if cfg.env.id != GYM_ID:
+            raise KeyError(f"{run}: env.id={cfg.env.id}; --rollouts draws the off-road task only")
+        probe = make_env(cfg.env, num_envs=1, seed=0)
+        if cfg.algo.name == "acer":
+            from beta_rl.trainers.acer import _loss, build
+
+            actor, value, advantage, _ = build(
+                cfg, probe.observation_spec, probe.action_spec_unbatched
+            )
+            loss = _loss(cfg, actor, value, advantage)
+        else:
+            from beta_rl.objectives.trpo import TRPOLoss
+            from beta_rl.trainers.trpo import build
+
+            actor, critic, _ = build(cfg, probe.observation_spec, probe.action_spec_unbatched)
+            loss = TRPOLoss(actor, critic)
+        loss.load_state_dict(state["loss"])
+        env = gym.make(GYM_ID, render_mode="rgb_array", **env_kwargs(cfg.env))
+        for e, ax in enumerate(row):
+            obs, _ = env.reset(seed=seed + e)
+            total, done = 0.0, False
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                while not done:
+                    td = TensorDict({k: torch.as_tensor(v) for k, v in obs.items()})
+                    obs, reward, terminated, truncated, _ = env.step(actor(td)["action"].numpy())
+                    total, done = total + reward, terminated or truncated
+            ax.imshow(env.render())
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"return {total:.1f}", fontsize=8)
+            if e == 0:
+                ax.set_ylabel(f"{cfg.algo.name} {cfg.dist.name} s{cfg.seed}", fontsize=8)
+        env.close()
+    fig.tight_layout()
+    fig.savefig(out)
+    return Path(out)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m beta_rl.report", description=__doc__)
-    parser.add_argument("sweep_dir", type=Path)
+    parser.add_argument(
+        "sweep_dir", type=Path, nargs="+", help="a sweep (or, with --rollouts, runs)"
+    )
     parser.add_argument("--metric", default="eval/return")
+    parser.add_argument("--panel", default="env", help="env, or an override key (replay_ratio)")
+    parser.add_argument("--rollouts", type=Path, metavar="OUT.png", help="draw ATV rollouts")
+    parser.add_argument("--episodes", type=int, default=3)
     args = parser.parse_args(argv)
+    if args.rollouts:
+        try:
+            print(f"wrote {atv_rollouts(args.sweep_dir, args.rollouts, args.episodes)}")
+        except (FileNotFoundError, KeyError) as err:
+            print(f"beta-rl-report: error: {err}", file=sys.stderr)
+            sys.exit(2)
+        return
+    if len(args.sweep_dir) != 1:
+        parser.error("give one sweep directory (several run directories only with --rollouts)")
     try:
-        png, md = report(args.sweep_dir, args.metric)
+        png, md = report(args.sweep_dir[0], args.metric, args.panel)
     except (FileNotFoundError, KeyError) as err:
         print(f"beta-rl-report: error: {err}", file=sys.stderr)
         sys.exit(2)
