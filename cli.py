@@ -7,7 +7,10 @@ Usage::
     beta-rl -m dist=beta,gaussian seed=0,1,2  # a multirun sweep
     beta-rl --cfg job                         # print the composed config
 
-User errors (a bad value, an unknown option) print one line and exit with code 2.
+User errors (a bad value, an unknown option) print one line and exit with code 2. In a multirun,
+a job that fails (a bad value in one combination, a crash) is reported in one line, its traceback
+written to ``<run_dir>/FAILED``, and the sweep goes on; the command then exits with code 1 and a
+line naming the failed jobs.
 """
 
 from __future__ import annotations
@@ -15,10 +18,13 @@ from __future__ import annotations
 import logging
 import re
 import sys
+import traceback
 from importlib import resources
+from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from beta_rl.errors import ConfigError
@@ -26,6 +32,21 @@ from beta_rl.errors import ConfigError
 CONFIG_PACKAGE = "beta_rl.conf"
 _GROUP_OVERRIDE = re.compile(r"^[+~]?([a-z_]+)=([A-Za-z0-9_.,\-]*)$")
 _KEY_OVERRIDE = re.compile(r"^([A-Za-z_][\w]*(?:\.[\w]+)*)=")
+
+
+_FAILED_JOBS: list[str] = []  # the jobs of this process's multirun that failed
+
+
+def _job_failed(err: BaseException) -> None:
+    """Record a failed multirun job: one line on stderr, the traceback in ``<run_dir>/FAILED``."""
+    hc = HydraConfig.get()
+    name = " ".join(hc.overrides.task) or f"job {hc.job.num}"
+    run_dir = Path(hc.runtime.output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "FAILED").write_text("".join(traceback.format_exception(err)))
+    first = str(err).splitlines()[0] if str(err) else type(err).__name__
+    print(f"beta-rl: job failed ({name}): {first}; the sweep goes on", file=sys.stderr)
+    _FAILED_JOBS.append(name)
 
 
 def _fail(message: str) -> None:
@@ -91,10 +112,19 @@ def run(cfg: DictConfig) -> float:
     # TorchRL logs spec-inference chatter at INFO; the progress bar is the CLI's status line.
     logging.getLogger("torchrl").setLevel(logging.WARNING)
 
+    multirun = HydraConfig.get().mode == RunMode.MULTIRUN
     try:
         summary = train(cfg, HydraConfig.get().runtime.output_dir)
     except ConfigError as err:
-        _fail(str(err))
+        if not multirun:
+            _fail(str(err))
+        _job_failed(err)
+        return float("nan")
+    except Exception as err:
+        if not multirun:
+            raise
+        _job_failed(err)
+        return float("nan")
     print(
         f"beta-rl: done | final eval return {summary['final_return']:.1f} | "
         f"{summary['frames']} frames | {summary['wall_time']:.1f} s | run dir {summary['run_dir']}"
@@ -107,6 +137,12 @@ def main() -> None:
     check_group_overrides(sys.argv[1:])
     check_key_overrides(sys.argv[1:])
     run()
+    if _FAILED_JOBS:
+        print(
+            f"beta-rl: {len(_FAILED_JOBS)} job(s) of the sweep failed: {'; '.join(_FAILED_JOBS)}",
+            file=sys.stderr,
+        )
+        sys.exit(1)
 
 
 if __name__ == "__main__":

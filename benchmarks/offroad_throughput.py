@@ -56,6 +56,15 @@ def gym_rate(seconds: float) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def cpu_times() -> tuple[float, float]:
+    """(steal, total) jiffies of all CPUs from /proc/stat (Linux; zeros elsewhere)."""
+    try:
+        fields = [float(v) for v in open("/proc/stat").readline().split()[1:]]
+    except OSError:
+        return 0.0, 0.0
+    return fields[7], sum(fields[:8])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[64, 256, 1024, 4096])
@@ -66,6 +75,7 @@ def main() -> None:
         f"# {platform.node()} · {os.cpu_count()} CPU cores · torch {torch.__version__} · "
         f"{torch.get_num_threads()} threads · device {args.device}"
     )
+    steal0, total0 = cpu_times()
     one = gym_rate(args.seconds)
     print(f"gymnasium {GYM_ID}, one vehicle at a time: {one:,.0f} steps/s")
     for b in args.batch:
@@ -73,6 +83,12 @@ def main() -> None:
         print(
             f"OffRoadEnv B={b:>5}: {rate:>10,.0f} vehicle-steps/s  ({rate / one:5.1f}× gymnasium; "
             f"{ended:.1f} episodes reset per step)"
+        )
+    steal1, total1 = cpu_times()
+    if total1 > total0:
+        # On a shared VM the hypervisor can take a large share of the cores ("steal").
+        print(
+            f"CPU time stolen by the hypervisor during the run: {100 * (steal1 - steal0) / (total1 - total0):.0f}%"
         )
 
 

@@ -157,3 +157,29 @@ def test_cli_loggers_work_offline(cli, tmp_path, logger, produced):
     assert "eval/return" in (run / "metrics.csv").read_text()
     if logger == "wandb":
         assert list((run / "wandb").glob("offline-run-*")), "wandb ran offline, no account needed"
+
+
+def test_a_failing_multirun_job_does_not_stop_the_sweep(tmp_path):
+    """seed=-1 fails validation; the jobs before and after it still run, the failure is one line,
+    its traceback lands in the job's FAILED file, and the command exits with code 1."""
+    sweep = tmp_path / "sweep"
+    result = run_cli(
+        "-m",
+        "algo=ac",
+        "total_frames=200",
+        "algo.num_envs=4",
+        "eval.episodes=1",
+        "logger=csv",
+        "seed=0,-1,1",
+        f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert result.returncode == 1, result.stderr[-2000:]
+    failed = [line for line in result.stderr.splitlines() if "job failed" in line]
+    assert len(failed) == 1 and "seed=-1: must be an integer >= 0" in failed[0]
+    assert "1 job(s) of the sweep failed" in result.stderr.strip().splitlines()[-1]
+    runs = {p.name.split("_", 1)[0]: p for p in sweep.iterdir() if p.is_dir()}
+    assert (runs["1"] / "FAILED").exists() and not (runs["1"] / "learning_curve.png").exists()
+    for ok in ("0", "2"):
+        assert (runs[ok] / "learning_curve.png").exists()
