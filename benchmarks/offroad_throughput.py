@@ -59,7 +59,8 @@ def gym_rate(seconds: float) -> float:
 def cpu_times() -> tuple[float, float]:
     """(steal, total) jiffies of all CPUs from /proc/stat (Linux; zeros elsewhere)."""
     try:
-        fields = [float(v) for v in open("/proc/stat").readline().split()[1:]]
+        with open("/proc/stat") as stat:
+            fields = [float(v) for v in stat.readline().split()[1:]]
     except OSError:
         return 0.0, 0.0
     return fields[7], sum(fields[:8])
