@@ -89,7 +89,8 @@ def check_key_overrides(args: list[str]) -> None:
     for arg in args:
         match = _GROUP_OVERRIDE.match(arg)
         if match and match.group(1) in groups:
-            choices.append(f"{match.group(1)}={match.group(2).split(',')[0]}")
+            plus = "+" if arg.startswith("+") else ""
+            choices.append(f"{plus}{match.group(1)}={match.group(2).split(',')[0]}")
             continue
         match = _KEY_OVERRIDE.match(arg)
         if match and not match.group(1).startswith("hydra."):

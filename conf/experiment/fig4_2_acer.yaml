@@ -1,0 +1,34 @@
+# @package _global_
+# Figure 4.2, off-policy (thesis §4.2): ACER (replay ratio 8 as in the thesis' MuJoCo runs, c = 10,
+# δ = 1, Gaussian σ in [1e-4, h]) on InvertedPendulum, InvertedDoublePendulum and Humanoid; the
+# learning rate of each job drawn log-uniformly from [1e-4, 5e-4] (the paper's range),
+# reproducibly from its seed; 3 tasks × 2 dists × 3 seeds.
+#   beta-rl -m +experiment=fig4_2_acer [experiment.scale=quick]
+defaults:
+  - override /algo: acer
+
+experiment:
+  name: fig4_2_acer
+  scale: full                  # full | quick
+  frames:
+    full: ${env.total_frames}  # 1,000,000 per job
+    quick: 1600
+  eval_every:
+    full: 20000
+    quick: 800
+
+total_frames: ${experiment.frames.${experiment.scale}}
+replay_ratio: 8
+algo:
+  lr: ${loguniform:1e-4,5e-4,${seed}}  # log-uniform in [1e-4, 5e-4], drawn from the seed
+eval:
+  interval_frames: ${experiment.eval_every.${experiment.scale}}
+
+hydra:
+  sweep:
+    dir: runs/sweeps/${experiment.name}_${experiment.scale}/${now:%Y-%m-%d_%H-%M-%S}
+  sweeper:
+    params:
+      env: inverted_pendulum,inverted_double_pendulum,humanoid
+      dist: beta,gaussian
+      seed: 0,1,2

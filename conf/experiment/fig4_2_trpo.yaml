@@ -1,0 +1,35 @@
+# @package _global_
+# Figure 4.2, on-policy (thesis §4.2): TRPO with modular_rl's battery settings (conf/algo/trpo.yaml:
+# max_kl 0.01, cg_damping 0.1, GAE 0.995/0.97, 64-64 tanh; frames per batch per task) on
+# InvertedPendulum, InvertedDoublePendulum and Humanoid; 3 tasks × 2 dists × 3 seeds.
+#   beta-rl -m +experiment=fig4_2_trpo [experiment.scale=quick]
+defaults:
+  - override /algo: trpo
+
+experiment:
+  name: fig4_2_trpo
+  scale: full                  # full | quick
+  frames:
+    full: ${env.total_frames}  # 1,000,000 per job (Tianshou's TRPO benchmarks' budget)
+    quick: 2000
+  batch:                       # algo.frames_per_batch, per scale
+    full: ${oc.select:env.trpo_frames_per_batch,5000}  # 5,000 / 15,000 / 50,000 (modular_rl)
+    quick: 1000
+  eval_every:
+    full: 50000
+    quick: 1000
+
+total_frames: ${experiment.frames.${experiment.scale}}
+algo:
+  frames_per_batch: ${experiment.batch.${experiment.scale}}
+eval:
+  interval_frames: ${experiment.eval_every.${experiment.scale}}
+
+hydra:
+  sweep:
+    dir: runs/sweeps/${experiment.name}_${experiment.scale}/${now:%Y-%m-%d_%H-%M-%S}
+  sweeper:
+    params:
+      env: inverted_pendulum,inverted_double_pendulum,humanoid
+      dist: beta,gaussian
+      seed: 0,1,2

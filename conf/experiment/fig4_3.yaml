@@ -1,0 +1,36 @@
+# @package _global_
+# Figure 4.3 (thesis §4.3): ACER on the off-road ATV task at replay ratios 0.25, 1 and 4, Beta
+# against Gaussian; the learning rate drawn log-uniformly from [1e-4, 5e-4] per job from its seed;
+# 3 ratios × 2 dists × 3 seeds. One collector process with 16 vehicles: the batched task is cheap,
+# the learner is the cost, so two jobs can share 2 cores (hydra/launcher=joblib).
+#   beta-rl -m +experiment=fig4_3 [experiment.scale=quick]
+defaults:
+  - override /algo: acer
+  - override /env: atv
+
+experiment:
+  name: fig4_3
+  scale: full                  # full | quick
+  frames:
+    full: ${env.total_frames}  # 500,000 per job
+    quick: 1600
+  eval_every:
+    full: 10000
+    quick: 800
+
+total_frames: ${experiment.frames.${experiment.scale}}
+algo:
+  lr: ${loguniform:1e-4,5e-4,${seed}}
+  num_workers: 1
+  envs_per_worker: 16
+eval:
+  interval_frames: ${experiment.eval_every.${experiment.scale}}
+
+hydra:
+  sweep:
+    dir: runs/sweeps/${experiment.name}_${experiment.scale}/${now:%Y-%m-%d_%H-%M-%S}
+  sweeper:
+    params:
+      replay_ratio: 0.25,1,4
+      dist: beta,gaussian
+      seed: 0,1,2

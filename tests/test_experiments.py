@@ -1,0 +1,83 @@
+"""The paper-reproduction presets (`+experiment=...`): composition, budgets, lr draws, one quick sweep."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import beta_rl.conf as conf
+import pytest
+from omegaconf import OmegaConf
+
+from beta_rl.report import report
+from beta_rl.train import validate
+from cli import group_options
+from tests.conftest import compose_config, run_cli
+
+PRESETS = {
+    "fig4_1": ("ac", {"env": "mountaincar,pendulum", "dist": "beta,gaussian", "seed": "0,1,2"}),
+    "fig4_2_trpo": ("trpo", {"dist": "beta,gaussian", "seed": "0,1,2"}),
+    "fig4_2_acer": ("acer", {"dist": "beta,gaussian", "seed": "0,1,2"}),
+    "fig4_3": ("acer", {"replay_ratio": "0.25,1,4", "dist": "beta,gaussian", "seed": "0,1,2"}),
+}
+
+
+def test_every_preset_is_listed():
+    assert group_options("experiment") == sorted(PRESETS)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("scale", ["full", "quick"])
+def test_presets_compose_validate_and_state_their_grid(name, scale):
+    cfg = compose_config(f"+experiment={name}", f"experiment.scale={scale}")
+    OmegaConf.resolve(cfg)
+    validate(cfg)
+    algo, grid = PRESETS[name]
+    assert cfg.algo.name == algo
+    preset = OmegaConf.load(Path(conf.__file__).parent / "experiment" / f"{name}.yaml")
+    params = dict(preset.hydra.sweeper.params)
+    for key, values in grid.items():
+        assert params[key] == values
+    if scale == "full":
+        assert cfg.total_frames == cfg.env.total_frames
+    else:
+        assert cfg.total_frames <= 2000
+    if name == "fig4_3":
+        assert cfg.env.name == "atv" and cfg.model.name == "conv"
+
+
+def test_acer_presets_draw_the_learning_rate_log_uniformly_from_the_seed():
+    rates = []
+    for seed in range(200):
+        cfg = compose_config("+experiment=fig4_2_acer", f"seed={seed}")
+        rates.append(cfg.algo.lr)
+    assert all(1e-4 <= r <= 5e-4 for r in rates)
+    again = compose_config("+experiment=fig4_2_acer", "seed=7").algo.lr
+    assert again == rates[7]
+    logs = [(math.log(r) - math.log(1e-4)) / (math.log(5e-4) - math.log(1e-4)) for r in rates]
+    assert abs(sum(logs) / len(logs) - 0.5) < 0.07  # uniform in log space
+    assert len(set(rates)) == len(rates)
+
+
+def test_a_quick_preset_sweep_runs_and_reports(tmp_path):
+    """fig4_1 at experiment.scale=quick, cut to one task and one seed (2 jobs), then the report."""
+    sweep = tmp_path / "sweep"
+    result = run_cli(
+        "-m",
+        "+experiment=fig4_1",
+        "experiment.scale=quick",
+        "logger=csv",
+        "algo.num_envs=4",
+        "eval.episodes=2",
+        "hydra.sweeper.params.env=pendulum",
+        "hydra.sweeper.params.seed=0",
+        f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    runs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert len(runs) == 2
+    png, md = report(sweep)
+    table = md.read_text()
+    assert png.exists() and "dist=beta" in table and "dist=gaussian" in table
