@@ -7,7 +7,8 @@ Usage::
     beta-rl -m dist=beta,gaussian seed=0,1,2  # a multirun sweep
     beta-rl --cfg job                         # print the composed config
 
-User errors (a bad value, an unknown option) print one line and exit with code 2. In a multirun,
+User errors (a bad value, an unknown option) print one line and exit with code 2; a run that
+diverges (a NaN or inf in a loss, gradient or parameter) stops with one line and exit code 3. In a multirun,
 a job that fails (a bad value in one combination, a crash) is reported in one line, its traceback
 written to ``<run_dir>/FAILED``, and the sweep goes on; the command then exits with code 1 and a
 line naming the failed jobs.
@@ -27,7 +28,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from beta_rl.errors import ConfigError
+from beta_rl.errors import ConfigError, TrainingDiverged
 
 CONFIG_PACKAGE = "beta_rl.conf"
 _GROUP_OVERRIDE = re.compile(r"^[+~]?([a-z_]+)=([A-Za-z0-9_.,\-]*)$")
@@ -119,6 +120,12 @@ def run(cfg: DictConfig) -> float:
     except ConfigError as err:
         if not multirun:
             _fail(str(err))
+        _job_failed(err)
+        return float("nan")
+    except TrainingDiverged as err:
+        if not multirun:
+            print(f"beta-rl: error: {err}", file=sys.stderr)
+            sys.exit(3)
         _job_failed(err)
         return float("nan")
     except Exception as err:

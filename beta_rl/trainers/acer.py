@@ -40,6 +40,7 @@ from beta_rl.trainers.common import (
     Progress,
     actor_from_config,
     check_rendering,
+    ensure_finite,
     episode_metrics,
     evaluate,
     make_collector,
@@ -190,6 +191,16 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
         # together, would shrink the policy's step with it.
         actor_norm = nn.utils.clip_grad_norm_(actor_params, max_grad_norm)
         critic_norm = nn.utils.clip_grad_norm_(critic_params, max_grad_norm)
+        ensure_finite(
+            {
+                "loss_objective": out["loss_objective"],
+                "loss_critic": out["loss_critic"],
+                "grad_norm_actor": actor_norm,
+                "grad_norm_critic": critic_norm,
+            },
+            iteration=iteration,
+            checkpoint=ckpt_path,
+        )
         optim.step()
         average.step()
         loss.sync_average_buffers()

@@ -28,6 +28,7 @@ from beta_rl.trainers.common import (
     Progress,
     actor_from_config,
     check_rendering,
+    ensure_finite,
     episode_metrics,
     evaluate,
     policy_metrics,
@@ -99,39 +100,42 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     logger.log({"eval/return": last_eval}, 0)
     finished: list = []
     t0, frames0 = time.perf_counter(), 0
-    for it, batch in enumerate(collector, start=1):
-        frames += batch.numel()
-        loss_td = loss_module(batch)
-        loss = loss_td["loss_objective"] + loss_td["loss_entropy"] + loss_td["loss_critic"]
-        optim.zero_grad(set_to_none=True)
-        loss.backward()
-        optim.step()
-        finished.append(episode_metrics(batch))
-        if it % log_every == 0 or it == iterations:
-            now = time.perf_counter()
-            metrics = {
-                "train/frames": frames,
-                "time/steps_per_second": (frames - frames0) / max(now - t0, 1e-9),
-                "loss/objective": loss_td["loss_objective"].item(),
-                "loss/critic": loss_td["loss_critic"].item(),
-                "loss/entropy": loss_td["loss_entropy"].item(),
-                "policy/entropy": loss_td["entropy"].item(),
-                "policy/advantage_abs": loss_td["advantage_abs"].item(),
-                **policy_metrics(batch, cfg.dist.name),
-            }
-            metrics.update(_merge(finished))
-            finished.clear()
-            t0, frames0 = now, frames
-            logger.log(metrics, frames)
-            progress.set_return(metrics.get("train/episode_return"))
-        if it % eval_every == 0 or it == iterations:
-            last_eval = evaluate(eval_env, actor, horizon)
-            logger.log({"eval/return": last_eval}, frames)
-            progress.set_eval(last_eval)
-        progress.update(batch.numel())
-    progress.close()
-    collector.shutdown()
-    eval_env.close()
+    try:
+        for it, batch in enumerate(collector, start=1):
+            frames += batch.numel()
+            loss_td = loss_module(batch)
+            loss = loss_td["loss_objective"] + loss_td["loss_entropy"] + loss_td["loss_critic"]
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            ensure_finite({"loss": loss.detach()}, iteration=it)
+            optim.step()
+            finished.append(episode_metrics(batch))
+            if it % log_every == 0 or it == iterations:
+                now = time.perf_counter()
+                metrics = {
+                    "train/frames": frames,
+                    "time/steps_per_second": (frames - frames0) / max(now - t0, 1e-9),
+                    "loss/objective": loss_td["loss_objective"].item(),
+                    "loss/critic": loss_td["loss_critic"].item(),
+                    "loss/entropy": loss_td["loss_entropy"].item(),
+                    "policy/entropy": loss_td["entropy"].item(),
+                    "policy/advantage_abs": loss_td["advantage_abs"].item(),
+                    **policy_metrics(batch, cfg.dist.name),
+                }
+                metrics.update(_merge(finished))
+                finished.clear()
+                t0, frames0 = now, frames
+                logger.log(metrics, frames)
+                progress.set_return(metrics.get("train/episode_return"))
+            if it % eval_every == 0 or it == iterations:
+                last_eval = evaluate(eval_env, actor, horizon)
+                logger.log({"eval/return": last_eval}, frames)
+                progress.set_eval(last_eval)
+            progress.update(batch.numel())
+    finally:  # also on an error, so that the bar does not print after its message
+        progress.close()
+        collector.shutdown()
+        eval_env.close()
     if cfg.eval.video:
         record_video(cfg.env, actor, Path(run_dir) / "eval.gif", horizon, int(cfg.seed) + 20_000)
     return {"final_return": last_eval, "frames": frames}

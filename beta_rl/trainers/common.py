@@ -19,13 +19,15 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from beta_rl.envs import env_kwargs, make_env
-from beta_rl.errors import ConfigError
+from beta_rl.errors import ConfigError, TrainingDiverged
 from beta_rl.policies import make_actor, param_keys
 
 __all__ = [
     "Progress",
     "actor_from_config",
     "check_rendering",
+    "diverged",
+    "ensure_finite",
     "episode_metrics",
     "evaluate",
     "make_collector",
@@ -76,6 +78,40 @@ def actor_from_config(
         clip=dist_cfg.get("clip", "env"),
         sigma=dist_cfg.get("sigma", "softplus"),
         in_keys=in_keys,
+    )
+
+
+def ensure_finite(
+    values: dict[str, float | torch.Tensor],
+    *,
+    iteration: int,
+    checkpoint: Path | None = None,
+    parameters=None,
+) -> None:
+    """Stop training at the first NaN or inf among ``values`` (losses, gradient norms) or in
+    ``parameters``, with a message naming the iteration and the last good checkpoint.
+
+    Raises:
+        TrainingDiverged: before the bad update is applied or checkpointed.
+    """
+    bad = [
+        f"{k}={float(v)}" for k, v in values.items() if not torch.isfinite(torch.as_tensor(v)).all()
+    ]
+    if parameters is not None and not bad:
+        bad = ["a parameter"] if any(not torch.isfinite(p).all() for p in parameters) else []
+    if bad:
+        raise diverged(", ".join(bad), iteration, checkpoint)
+
+
+def diverged(what: str, iteration: int, checkpoint: Path | None = None) -> TrainingDiverged:
+    """The :class:`TrainingDiverged` error for ``what`` (e.g. ``loss=nan``) at ``iteration``."""
+    saved = (
+        f"the last good checkpoint is {checkpoint} (resume=PATH continues from it)"
+        if checkpoint is not None and Path(checkpoint).exists()
+        else "no checkpoint had been written yet"
+    )
+    return TrainingDiverged(
+        f"iteration {iteration}: {what} is not finite; training stopped, {saved}"
     )
 
 

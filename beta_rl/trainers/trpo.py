@@ -30,6 +30,8 @@ from beta_rl.trainers.common import (
     Progress,
     actor_from_config,
     check_rendering,
+    diverged,
+    ensure_finite,
     episode_metrics,
     evaluate,
     make_collector,
@@ -127,9 +129,18 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
             frames += batch.numel()
             loss.compute_advantage(batch)
             flat = batch.reshape(-1)
-            info = loss.policy_step(flat)
+            try:
+                info = loss.policy_step(flat)
+            except FloatingPointError:  # the surrogate's gradient (TRPOLoss checks it)
+                raise diverged("the surrogate's gradient", iteration, ckpt_path) from None
             critic_loss = fit_critic(
                 loss, critic_optim, flat, int(algo.critic_epochs), int(algo.critic_minibatch)
+            )
+            ensure_finite(
+                {"trpo/kl": info.kl, "loss/critic": critic_loss},
+                iteration=iteration,
+                checkpoint=ckpt_path,
+                parameters=loss.parameters(),
             )
             norm.update(flat["observation"])
             collector.update_policy_weights_()

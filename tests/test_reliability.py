@@ -1,0 +1,103 @@
+"""Numerical safety: a NaN stops a run with one message and leaves the last checkpoint intact."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
+
+from beta_rl.checkpoint import load_checkpoint
+from beta_rl.errors import TrainingDiverged
+from beta_rl.train import train
+from tests.conftest import compose_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+NAN_AFTER = 150  # steps of each copy before its rewards turn NaN
+
+
+class NaNRewardPendulum(PendulumEnv):
+    """Pendulum whose reward becomes NaN after NAN_AFTER steps (a stand-in for a diverging task)."""
+
+    def reset(self, **kwargs):
+        self._t = getattr(self, "_t", 0)
+        return super().reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        self._t += 1
+        return obs, (np.nan if self._t > NAN_AFTER else reward), terminated, truncated, info
+
+
+gym.register("NaNRewardPendulum-v0", entry_point=NaNRewardPendulum, max_episode_steps=200)
+
+RUNS = {
+    "acer": (
+        "algo=acer",
+        "algo.num_workers=1",
+        "algo.envs_per_worker=2",
+        "algo.segment_length=50",
+        "algo.replay_start_frames=0",
+        "total_frames=2000",
+    ),
+    "trpo": (
+        "algo=trpo",
+        "algo.num_workers=1",
+        "algo.envs_per_worker=2",
+        "algo.frames_per_batch=100",
+        "total_frames=2000",
+    ),
+    "ac": ("algo=ac", "algo.num_envs=2", "total_frames=2000"),
+}
+
+
+@pytest.mark.parametrize("algo", sorted(RUNS))
+def test_a_nan_stops_the_run_naming_the_iteration_and_the_last_good_checkpoint(tmp_path, algo):
+    cfg = compose_config(
+        *RUNS[algo],
+        "env.id=NaNRewardPendulum-v0",
+        "logger=csv",
+        "eval.episodes=1",
+        "checkpoint.every_iterations=1",
+        "eval.interval_frames=100000",
+    )
+    with pytest.raises(TrainingDiverged, match=r"iteration \d+: .* is not finite") as err:
+        train(cfg, tmp_path)
+    message = str(err.value)
+    assert "\n" not in message
+    ckpt = tmp_path / "checkpoints" / "last.pt"
+    if algo == "ac":  # the §4.1 actor-critic keeps no checkpoints
+        assert "no checkpoint had been written yet" in message
+        return
+    assert str(ckpt) in message
+    state = load_checkpoint(ckpt)  # intact, and from before the first NaN reward
+    assert 0 < state["frames"] <= 2 * NAN_AFTER + 100
+
+
+def test_the_cli_reports_divergence_in_one_line_with_exit_code_3(tmp_path):
+    """The real command line (its process registers the NaN task first, then runs cli.main)."""
+    args = [
+        "algo=ac",
+        "env.id=NaNRewardPendulum-v0",
+        "algo.num_envs=2",
+        "total_frames=2000",
+        "logger=none",
+        "eval.episodes=1",
+        f"hydra.run.dir={tmp_path / 'run'}",
+    ]
+    code = (
+        "import sys; import tests.test_reliability; import cli; "
+        f"sys.argv = ['beta-rl', *{args!r}]; cli.main()"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 3, result.stderr[-2000:]
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("beta-rl: error: iteration ") and "is not finite" in last
+    assert "Traceback" not in result.stderr
