@@ -244,18 +244,22 @@ def test_average_policy_network_follows_with_soft_updates():
     ]
     moved = [(a - b) for a, b in zip(after, before, strict=True) if (a - b).abs().sum() > 0]
     assert moved and all(torch.allclose(m, torch.full_like(m, 0.005), atol=1e-6) for m in moved)
-    # The running observation statistics are not averaged: the average policy reads the current.
+    # The running observation statistics are not averaged: the average policy reads the current
+    # ones, while its parameters stay an average (they must not be copied from the policy).
     norm = loss.actor_network.module[0].module[0][0]
     norm.update(torch.randn(100, 3) * 4 + 2)
     average.step()
     loss.sync_average_buffers()
+    buffers = {tuple(n.split(".")) for n, _ in loss.actor_network.named_buffers()}
+    assert {k[-1] for k in buffers} >= {"mean", "var", "count"}
     for key, target in loss.target_actor_network_params.items(True, True):
-        if not isinstance(target, torch.nn.Parameter):
-            torch.testing.assert_close(target, loss.actor_network_params[key])
-    assert any(
-        not isinstance(t, torch.nn.Parameter) and t.dim() and (t != 0).any() and (t != 1).any()
-        for t in loss.target_actor_network_params.values(True, True)
-    )
+        current = loss.actor_network_params[key]
+        if key in buffers:
+            torch.testing.assert_close(target, current)
+        elif current.is_floating_point() and current.requires_grad:
+            assert not torch.allclose(target, current), key  # 1.0 apart before, 0.99 now
+    obs = TensorDict({"observation": torch.randn(8, 3)}, [8])
+    assert not torch.allclose(loss._stats(obs, average=True)["alpha"], loss._stats(obs)["alpha"])
 
 
 def test_loss_keys_can_be_renamed():

@@ -231,6 +231,12 @@ class ACERLoss(LossModule):
             m for m in actor_network.modules() if isinstance(m, ProbabilisticTensorDictModule)
         ][-1]
         self._stat_keys = list(dist_module.in_keys)
+        self._buffer_keys = [tuple(n.split(".")) for n, _ in actor_network.named_buffers()]
+        missing = [
+            k for k in self._buffer_keys if k not in self.actor_network_params.keys(True, True)
+        ]
+        if missing:  # the functional copy must mirror the module's names
+            raise RuntimeError(f"ACERLoss: buffers {missing} not found in the actor's parameters")
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator: the Retrace targets are computed in forward
@@ -271,10 +277,11 @@ class ACERLoss(LossModule):
         ``SoftUpdate`` averages every tensor of the target, buffers included; the average policy
         network is an average of the policy's *parameters* (Wang et al. 2016, §3.3) and must
         read observations as the current policy does, so call this after each soft update."""
-        source = self.actor_network_params
-        for key, target in self.target_actor_network_params.items(True, True):
-            if not isinstance(target, torch.nn.Parameter):
-                target.copy_(source[key])
+        # The target's entries are plain tensors, parameters and buffers alike: pick the
+        # buffers by their names in the actor module.
+        source, target = self.actor_network_params, self.target_actor_network_params
+        for key in self._buffer_keys:
+            target[key].copy_(source[key])
 
     # -- network calls ---------------------------------------------------------------------------
     # The networks hold the very Parameter objects of ``*_network_params`` (convert_to_functional
