@@ -250,12 +250,22 @@ class BoundedNormal(D.Distribution):
 @D.register_kl(ScaledBeta, ScaledBeta)
 def _kl_scaled_beta(p: ScaledBeta, q: ScaledBeta) -> torch.Tensor:
     """KL(p‖q) for two ScaledBetas on the same bounds: the unit-interval Betas' KL (the affine map
-    cancels), summed over action dimensions."""
+    cancels), summed over action dimensions.
+
+    Computed in float64: the closed form subtracts log-Beta and digamma terms that grow like
+    α log α, so in float32 it loses everything for large concentrations (α, β ≈ 1e6 gave −2
+    instead of 0.24); the result comes back in the inputs' dtype, gradients included."""
     if p.low.shape != q.low.shape or not (
         torch.equal(p.low, q.low) and torch.equal(p.high, q.high)
     ):
         raise ValueError("KL between ScaledBeta distributions needs the same low and high bounds")
-    return D.kl_divergence(p.base, q.base).sum(-1)
+    dtype = torch.promote_types(p.concentration1.dtype, q.concentration1.dtype)
+    wide = [
+        t.to(torch.float64)
+        for t in (p.concentration1, p.concentration0, q.concentration1, q.concentration0)
+    ]
+    kl = D.kl_divergence(D.Beta(wide[0], wide[1]), D.Beta(wide[2], wide[3]))
+    return kl.sum(-1).to(dtype)
 
 
 @D.register_kl(BoundedNormal, BoundedNormal)
