@@ -13,6 +13,7 @@ from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
 from beta_rl.checkpoint import load_checkpoint
 from beta_rl.errors import TrainingDiverged
+from beta_rl.loggers import read_metrics
 from beta_rl.train import train
 from tests.conftest import compose_config
 
@@ -101,3 +102,50 @@ def test_the_cli_reports_divergence_in_one_line_with_exit_code_3(tmp_path):
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith("beta-rl: error: iteration ") and "is not finite" in last
     assert "Traceback" not in result.stderr
+
+
+DETERMINISM = {
+    "ac": ("algo=ac", "algo.num_envs=4", "total_frames=400", "log_interval_frames=100"),
+    "trpo": (
+        "algo=trpo",
+        "algo.num_workers=1",
+        "algo.envs_per_worker=4",
+        "algo.frames_per_batch=200",
+        "total_frames=600",
+    ),
+    "acer": (
+        "algo=acer",
+        "algo.num_workers=1",
+        "algo.envs_per_worker=4",
+        "algo.segment_length=25",
+        "algo.replay_start_frames=0",
+        "replay_ratio=2",
+        "total_frames=600",
+        "log_interval_frames=100",
+    ),
+}
+
+
+@pytest.mark.parametrize("algo", sorted(DETERMINISM))
+def test_the_same_seed_gives_identical_metrics(tmp_path, algo):
+    """Two runs of one config and seed on CPU log the same values (timings aside); another seed
+    does not."""
+
+    def metrics(seed: int, name: str) -> dict:
+        cfg = compose_config(
+            *DETERMINISM[algo],
+            "env=pendulum",
+            "logger=csv",
+            "eval.episodes=2",
+            "eval.interval_frames=200",
+            f"seed={seed}",
+        )
+        train(cfg, tmp_path / name)
+        series = read_metrics(tmp_path / name)
+        return {k: v for k, v in series.items() if not k.startswith("time/")}
+
+    first, second, other = metrics(3, "a"), metrics(3, "b"), metrics(4, "c")
+    assert first.keys() == second.keys() and "eval/return" in first
+    for key in first:
+        assert [v for _, v in first[key]] == [v for _, v in second[key]], key
+    assert first["eval/return"] != other["eval/return"]
