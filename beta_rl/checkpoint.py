@@ -30,6 +30,7 @@ __all__ = [
 ]
 
 FORMAT = "beta-rl/1"
+LAST = "last.pt"  # the newest checkpoint of a run: checkpoints/last.pt
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
@@ -82,9 +83,14 @@ def save_training(
     loss: torch.nn.Module,
     optimizers: dict[str, torch.optim.Optimizer],
     counters: dict[str, int],
+    keep: int = 1,
 ) -> Path:
     """A trainer's checkpoint: the resolved config, the loss module's state, each optimizer's
-    state under its name, the RNG states and the counters (frames, iteration, ...)."""
+    state under its name, the RNG states and the counters (frames, iteration, ...).
+
+    Written atomically as ``frames_<N>.pt`` beside ``path`` (``.../last.pt``), which is then
+    pointed at it (a hard link swapped in by rename, where the file system allows, else a second
+    atomic write); only the newest ``keep`` numbered files are kept."""
     state: dict[str, Any] = {
         "config": OmegaConf.to_container(cfg, resolve=True),
         "loss": loss.state_dict(),
@@ -92,7 +98,20 @@ def save_training(
         "rng": rng_state(),
         **counters,
     }
-    return save_checkpoint(path, state)
+    path = Path(path)
+    numbered = save_checkpoint(
+        path.with_name(f"frames_{int(counters.get('frames', 0)):010d}.pt"), state
+    )
+    tmp = path.with_name(path.name + ".link")
+    try:
+        tmp.unlink(missing_ok=True)
+        os.link(numbered, tmp)
+        os.replace(tmp, path)
+    except OSError:
+        save_checkpoint(path, state)
+    for old in sorted(path.parent.glob("frames_*.pt"))[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
 
 
 def restore_training(

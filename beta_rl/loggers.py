@@ -37,15 +37,25 @@ class RunLogger:
         run_dir: the run directory (Hydra's output directory).
         exp_name: the run's name in the logger.
         config: the whole run config, logged as hyper-parameters.
+        resume_frames: a run resumed in its own directory from a checkpoint at this frame count:
+            rows ``metrics.csv`` holds beyond it (logged after that checkpoint, before the run
+            was stopped) are dropped, since the resumed run logs those iterations again.
     """
 
     def __init__(
-        self, cfg: DictConfig, run_dir: Path, exp_name: str, config: DictConfig | None = None
+        self,
+        cfg: DictConfig,
+        run_dir: Path,
+        exp_name: str,
+        config: DictConfig | None = None,
+        resume_frames: int | None = None,
     ) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._start = time.time()
         path = self.run_dir / CSV_NAME
+        if resume_frames is not None and path.exists():
+            _truncate_metrics(path, resume_frames)
         new = not path.exists()
         self._file = open(path, "a", newline="")  # noqa: SIM115 (kept open for the run)
         self._csv = csv.writer(self._file)
@@ -107,6 +117,21 @@ def _make_torchrl_logger(cfg: DictConfig, run_dir: Path, exp_name: str, config: 
         config=hparams,
         log_env_packages=False,
     )
+
+
+def _truncate_metrics(path: Path, frames: int) -> None:
+    """Keep the rows of ``path`` logged at or before ``frames`` (atomically rewritten)."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(float(r[0])) <= frames]
+    if len(kept) == len(rows):
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows(kept)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def read_metrics(run_dir: str | os.PathLike[str]) -> dict[str, list[tuple[int, float]]]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import random
 import re
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -13,6 +14,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
+from beta_rl.checkpoint import LAST, load_checkpoint
 from beta_rl.envs.offroad import GYM_ID as OFFROAD_ID
 from beta_rl.errors import ConfigError
 from beta_rl.loggers import LOGGERS, RunLogger
@@ -137,8 +139,14 @@ def validate(cfg: DictConfig) -> None:
             _number(cfg, f"algo.{key}", 0.0)
         _number(cfg, "algo.accept_ratio", 0.0, open_low=False)
     resume = cfg.get("resume")
-    if resume is not None and not Path(str(resume)).is_file():
-        raise ConfigError(f"resume={resume}: no such checkpoint file")
+    if resume is not None and resume != "auto":
+        if algo == "ac":
+            raise ConfigError(
+                "resume: the §4.1 actor-critic keeps no checkpoints; allowed: trpo, acer"
+            )
+        if not Path(str(resume)).is_file():
+            raise ConfigError(f"resume={resume}: no such checkpoint file; allowed: a path or auto")
+    _integer(cfg, "checkpoint.keep", 1)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -171,7 +179,19 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     trainer = _trainer(cfg.algo.name)
     seed_everything(int(cfg.seed))
     name = f"{cfg.algo.name}-{cfg.dist.name}-{cfg.env.name}-s{cfg.seed}"
-    logger = RunLogger(cfg.logger, run_dir, name, cfg)
+    resume_frames = None
+    if cfg.get("resume") == "auto":  # the run directory's newest checkpoint, if there is one
+        last = run_dir / "checkpoints" / LAST
+        cfg.resume = str(last) if last.is_file() else None
+        print(
+            f"beta-rl: resume=auto: continuing from {last}"
+            if last.is_file()
+            else f"beta-rl: resume=auto: no checkpoint in {run_dir}, starting afresh",
+            file=sys.stderr,
+        )
+    if cfg.get("resume"):
+        resume_frames = int(load_checkpoint(cfg.resume).get("frames", 0))
+    logger = RunLogger(cfg.logger, run_dir, name, cfg, resume_frames=resume_frames)
     start = time.perf_counter()
     try:
         result = trainer(cfg, device, logger, run_dir)

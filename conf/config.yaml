@@ -12,12 +12,14 @@ seed: 0                            # seeds torch, numpy, the environments and th
 total_frames: ${env.total_frames}  # environment steps to train for (the env's default budget)
 device: auto                       # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N
 log_interval_frames: 2000          # log training metrics every this many frames (ac, acer)
-resume: null                       # path of a checkpoint to continue from (trpo, acer)
+resume: null                       # a checkpoint to continue from (trpo, acer), or auto: this run
+                                   # directory's newest if any (set hydra.run.dir), else a fresh start
 replay_ratio: 4                    # acer: Poisson mean of off-policy updates per on-policy one
                                    # (0: on-policy ACER; the thesis: 8 on MuJoCo, 0.25/1/4 on ATV)
 
 checkpoint:
   every_iterations: 10  # write <run_dir>/checkpoints/last.pt every this many iterations and at the end
+  keep: 2               # numbered checkpoints kept beside it (checkpoints/frames_<N>.pt)
 
 eval:
   interval_frames: 10000  # evaluate the deterministic policy (mean action) every this many frames

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -15,7 +18,7 @@ from beta_rl.checkpoint import load_checkpoint
 from beta_rl.errors import TrainingDiverged
 from beta_rl.loggers import read_metrics
 from beta_rl.train import train
-from tests.conftest import compose_config
+from tests.conftest import beta_rl_command, compose_config, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -149,3 +152,90 @@ def test_the_same_seed_gives_identical_metrics(tmp_path, algo):
     for key in first:
         assert [v for _, v in first[key]] == [v for _, v in second[key]], key
     assert first["eval/return"] != other["eval/return"]
+
+
+KILL = {
+    "trpo": (
+        "algo=trpo",
+        "algo.num_workers=1",
+        "algo.envs_per_worker=4",
+        "algo.frames_per_batch=200",
+        "total_frames=6000",
+    ),
+    "acer": (
+        "algo=acer",
+        "algo.num_workers=1",
+        "algo.envs_per_worker=4",
+        "algo.segment_length=25",
+        "algo.replay_start_frames=0",
+        "total_frames=4000",
+        "log_interval_frames=100",
+    ),
+}
+
+
+@pytest.mark.parametrize("algo", sorted(KILL))
+def test_a_run_killed_with_sigkill_resumes_to_its_budget(tmp_path, algo):
+    """Kill a run mid-training (SIGKILL), rerun the same command with resume=auto: it ends at its
+    frame budget; each metric's frames strictly increase (nothing logged twice); numbered
+    checkpoints are kept to checkpoint.keep."""
+    run_dir = tmp_path / "run"
+    args = [
+        *KILL[algo],
+        "env=pendulum",
+        "logger=csv",
+        "eval.episodes=1",
+        "eval.interval_frames=1000",
+        "checkpoint.every_iterations=1",
+        "checkpoint.keep=2",
+        "resume=auto",
+        f"hydra.run.dir={run_dir}",
+    ]
+    env = {**os.environ, "WANDB_MODE": "offline", "MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(
+        [*beta_rl_command(), *args],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    last = run_dir / "checkpoints" / "last.pt"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if last.exists() and load_checkpoint(last)["frames"] >= 1000:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = load_checkpoint(last)["frames"]
+    budget = int(next(a for a in args if a.startswith("total_frames=")).split("=")[1])
+    assert 0 < killed_at < budget
+    result = run_cli(*args, cwd=tmp_path, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "resume=auto: continuing from" in result.stderr
+    series = read_metrics(run_dir)
+    assert series["train/frames"][-1][1] >= budget
+    for key, points in series.items():
+        frames = [f for f, _ in points]
+        assert frames == sorted(set(frames)), key  # strictly increasing: no iteration twice
+    assert len(list((run_dir / "checkpoints").glob("frames_*.pt"))) == 2
+    assert load_checkpoint(last)["frames"] >= budget
+
+
+def test_resuming_in_place_drops_the_rows_logged_after_the_checkpoint(tmp_path):
+    from omegaconf import OmegaConf
+
+    from beta_rl.loggers import RunLogger
+
+    cfg = OmegaConf.create({"backend": "csv"})
+    logger = RunLogger(cfg, tmp_path, "x")
+    for frames in (100, 200, 300):
+        logger.log({"train/frames": frames, "loss": 1.0}, frames)
+    logger.close()
+    logger = RunLogger(cfg, tmp_path, "x", resume_frames=200)  # the checkpoint was at 200
+    logger.log({"train/frames": 300, "loss": 2.0}, 300)
+    logger.close()
+    series = read_metrics(tmp_path)
+    assert series["train/frames"] == [(100, 100.0), (200, 200.0), (300, 300.0)]
+    assert series["loss"] == [(100, 1.0), (200, 1.0), (300, 2.0)]

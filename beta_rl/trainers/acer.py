@@ -212,7 +212,7 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
 
     def checkpoint() -> None:
         counters = {"frames": frames, "iteration": iteration, "updates": updates}
-        save_training(ckpt_path, cfg, loss, optimizers, counters)
+        save_training(ckpt_path, cfg, loss, optimizers, counters, keep=int(cfg.checkpoint.keep))
 
     progress = Progress(total)
     progress.update(frames)

@@ -113,7 +113,14 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     ckpt_path = Path(run_dir) / "checkpoints" / "last.pt"
 
     def checkpoint() -> None:
-        save_training(ckpt_path, cfg, loss, optimizers, {"frames": frames, "iteration": iteration})
+        save_training(
+            ckpt_path,
+            cfg,
+            loss,
+            optimizers,
+            {"frames": frames, "iteration": iteration},
+            keep=int(cfg.checkpoint.keep),
+        )
 
     progress = Progress(total)
     progress.update(frames)
