@@ -115,6 +115,8 @@ def run(cfg: DictConfig) -> float:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
 
     multirun = HydraConfig.get().mode == RunMode.MULTIRUN
+    if multirun and cfg.logger.get("backend") == "wandb" and cfg.logger.get("group") is None:
+        cfg.logger.group = Path(HydraConfig.get().sweep.dir).name  # a sweep is one wandb group
     try:
         summary = train(cfg, HydraConfig.get().runtime.output_dir)
     except ConfigError as err:

@@ -22,7 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from beta_rl.errors import ConfigError
 
-__all__ = ["LOGGERS", "RunLogger", "read_metrics"]
+__all__ = ["LOGGERS", "RunLogger", "read_metrics", "run_tags"]
 
 LOGGERS = ("wandb", "csv", "tensorboard", "none")
 WANDB_MODES = ("offline", "online", "disabled")
@@ -113,10 +113,24 @@ def _make_torchrl_logger(cfg: DictConfig, run_dir: Path, exp_name: str, config: 
         project=cfg.project,
         mode=mode,
         group=cfg.get("group"),
-        tags=list(cfg.get("tags") or []),
+        tags=run_tags(config, cfg.get("tags")),
         config=hparams,
         log_env_packages=False,
     )
+
+
+def run_tags(config: DictConfig | None, extra=None) -> list[str]:
+    """The dashboard tags of a run: ``algo=``, ``dist=``, ``env=`` (and ``replay_ratio=`` for
+    ACER) from its config, then the user's ``logger.tags``."""
+    tags: list[str] = []
+    if config is not None:
+        for key in ("algo", "dist", "env"):
+            name = OmegaConf.select(config, f"{key}.name")
+            if name is not None:
+                tags.append(f"{key}={name}")
+        if OmegaConf.select(config, "algo.name") == "acer":
+            tags.append(f"replay_ratio={config.replay_ratio}")
+    return tags + [str(t) for t in (extra or [])]
 
 
 def _truncate_metrics(path: Path, frames: int) -> None:

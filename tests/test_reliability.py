@@ -239,3 +239,17 @@ def test_resuming_in_place_drops_the_rows_logged_after_the_checkpoint(tmp_path):
     series = read_metrics(tmp_path)
     assert series["train/frames"] == [(100, 100.0), (200, 200.0), (300, 300.0)]
     assert series["loss"] == [(100, 1.0), (200, 1.0), (300, 2.0)]
+
+
+def test_dashboard_tags_name_algo_dist_env_and_replay_ratio():
+    from beta_rl.loggers import run_tags
+
+    cfg = compose_config("algo=acer", "dist=gaussian", "env=atv", "replay_ratio=0.25")
+    assert run_tags(cfg, ["paper"]) == [
+        "algo=acer",
+        "dist=gaussian",
+        "env=atv",
+        "replay_ratio=0.25",
+        "paper",
+    ]
+    assert run_tags(compose_config("algo=trpo")) == ["algo=trpo", "dist=beta", "env=pendulum"]
