@@ -200,7 +200,8 @@ def atv_rollouts(
             ax.set_yticks([])
             ax.set_title(f"return {total:.1f}", fontsize=8)
             if e == 0:
-                ax.set_ylabel(f"{cfg.algo.name} {cfg.dist.name} s{cfg.seed}", fontsize=8)
+                ratio = f" r={cfg.replay_ratio}" if cfg.algo.name == "acer" else ""
+                ax.set_ylabel(f"{cfg.algo.name} {cfg.dist.name}{ratio} s{cfg.seed}", fontsize=8)
         env.close()
     fig.tight_layout()
     fig.savefig(out)
