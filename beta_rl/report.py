@@ -3,7 +3,8 @@
 ``python -m beta_rl.report SWEEP_DIR`` groups the finished runs of a sweep by their overrides
 (seed aside), draws one panel per environment (or per value of ``--panel KEY``, e.g.
 ``replay_ratio``) with mean ± 1 std over seeds against frames, and writes ``report.png`` and
-``report.md`` (final return, mean ± std, per group) into SWEEP_DIR.
+``report.md`` into SWEEP_DIR: per group the final return (mean ± std), its interquartile mean with a
+95% bootstrap interval, the frames to ``--threshold`` and the Beta/Gaussian ratio.
 
 ``python -m beta_rl.report --rollouts OUT.png RUN_DIR...`` draws, for each run of the off-road
 task, deterministic episodes of its last checkpoint's policy on the same procedural maps (one row
@@ -24,7 +25,15 @@ from omegaconf import OmegaConf
 
 from beta_rl.loggers import read_metrics
 
-__all__ = ["aggregate", "atv_rollouts", "find_runs", "plot_learning_curve", "report"]
+__all__ = [
+    "aggregate",
+    "atv_rollouts",
+    "bootstrap_ci",
+    "find_runs",
+    "iqm",
+    "plot_learning_curve",
+    "report",
+]
 
 
 def plot_learning_curve(run_dir: str | Path, title: str = "") -> Path:
@@ -112,35 +121,80 @@ def find_runs(sweep_dir: str | Path, panel: str = "env") -> dict[str, dict[str, 
     return groups
 
 
+def iqm(values: np.ndarray) -> float:
+    """The interquartile mean: the mean of the middle 50% (scipy's 25% trimmed mean)."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(values, float), 0.25))
+
+
+def bootstrap_ci(
+    values: np.ndarray, stat=iqm, samples: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float]:
+    """A percentile bootstrap interval of ``stat`` over runs (resampled with replacement)."""
+    values = np.asarray(values, float)
+    rng = np.random.default_rng(seed)
+    draws = [stat(rng.choice(values, size=values.size, replace=True)) for _ in range(samples)]
+    low, high = np.percentile(draws, [50 * (1 - level), 50 * (1 + level)])
+    return float(low), float(high)
+
+
 def report(
-    sweep_dir: str | Path, metric: str = "eval/return", panel: str = "env"
+    sweep_dir: str | Path,
+    metric: str = "eval/return",
+    panel: str = "env",
+    threshold: float | None = None,
 ) -> tuple[Path, Path]:
     """Write ``report.png`` (one panel per env or ``panel`` value, mean ± 1 std over seeds) and
-    ``report.md``."""
+    ``report.md``: per group the final value (mean ± std), its interquartile mean with a 95%
+    bootstrap interval over seeds, the frames at which the mean curve first reaches
+    ``threshold`` (when given), and the Beta/Gaussian ratio of final means for groups that differ
+    only in the distribution."""
     sweep_dir = Path(sweep_dir)
     groups = find_runs(sweep_dir, panel)
     if not groups:
         raise FileNotFoundError(f"no finished runs under {sweep_dir}")
     fig = Figure(figsize=(5.5 * len(groups), 3.8), dpi=100)
     axes = fig.subplots(1, len(groups), squeeze=False)
+    reach = f" | frames to {threshold:g}" if threshold is not None else ""
     lines = [
-        f"| {panel} | group | seeds | final {metric} (mean ± std) |",
-        "| --- | --- | --- | --- |",
+        f"| {panel} | group | seeds | final {metric} (mean ± std) | IQM [95% bootstrap CI]{reach} |",
+        "| --- | --- | --- | --- | ---" + (" | --- |" if threshold is not None else " |"),
     ]
+    ratios = []
     for ax, (env, by_label) in zip(axes[0], sorted(groups.items()), strict=True):
+        finals_by_label = {}
         for label, dirs in sorted(by_label.items()):
             x, mean, std = aggregate(dirs, metric)
             ax.plot(x, mean, label=f"{label} (n={len(dirs)})")
             ax.fill_between(x, mean - std, mean + std, alpha=0.2)
             finals = np.array([read_metrics(d)[metric][-1][1] for d in dirs])
-            lines.append(
-                f"| {env} | {label} | {len(dirs)} | {finals.mean():.1f} ± {finals.std():.1f} |"
+            finals_by_label[label] = finals
+            low, high = bootstrap_ci(finals)
+            row = (
+                f"| {env} | {label} | {len(dirs)} | {finals.mean():.1f} ± {finals.std():.1f} | "
+                f"{iqm(finals):.1f} [{low:.1f}, {high:.1f}]"
             )
+            if threshold is not None:
+                hit = np.nonzero(mean >= threshold)[0]
+                row += f" | {int(x[hit[0]]):,}" if hit.size else " | not reached"
+            lines.append(row + " |")
+        for label, finals in finals_by_label.items():
+            other = label.replace("dist=beta", "dist=gaussian")
+            if "dist=beta" in label and other in finals_by_label:
+                g = finals_by_label[other].mean()
+                ratio = f"{finals.mean() / g:.2f}" if g != 0 else "—"
+                ratios.append(
+                    f"| {env} | {label.replace('dist=beta', '').strip() or '—'} | {ratio} |"
+                )
         ax.set_title(env)
         ax.set_xlabel("environment frames")
         ax.set_ylabel(metric)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
+    if ratios:
+        lines += ["", f"| {panel} | group | Beta / Gaussian (final means) |", "| --- | --- | --- |"]
+        lines += ratios
     fig.tight_layout()
     png, md = sweep_dir / "report.png", sweep_dir / "report.md"
     fig.savefig(png)
@@ -215,6 +269,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     parser.add_argument("--metric", default="eval/return")
     parser.add_argument("--panel", default="env", help="env, or an override key (replay_ratio)")
+    parser.add_argument("--threshold", type=float, help="report the frames to reach this value")
     parser.add_argument("--rollouts", type=Path, metavar="OUT.png", help="draw ATV rollouts")
     parser.add_argument("--episodes", type=int, default=3)
     args = parser.parse_args(argv)
@@ -228,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if len(args.sweep_dir) != 1:
         parser.error("give one sweep directory (several run directories only with --rollouts)")
     try:
-        png, md = report(args.sweep_dir[0], args.metric, args.panel)
+        png, md = report(args.sweep_dir[0], args.metric, args.panel, args.threshold)
     except (FileNotFoundError, KeyError) as err:
         print(f"beta-rl-report: error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from beta_rl.loggers import read_metrics
-from beta_rl.report import find_runs, report
+from beta_rl.report import bootstrap_ci, find_runs, iqm, report
 from tests.conftest import run_cli
 
 
@@ -36,3 +36,20 @@ def test_sweep_then_report_agrees_with_the_runs(tmp_path):
     for label, dirs in groups["pendulum"].items():
         finals = np.array([read_metrics(d)["eval/return"][-1][1] for d in dirs])
         assert f"| pendulum | {label} | 2 | {finals.mean():.1f} ± {finals.std():.1f} |" in table
+    # The Beta/Gaussian ratio of final means, and the threshold column.
+    beta, gauss = (
+        np.mean([read_metrics(d)["eval/return"][-1][1] for d in groups["pendulum"][k]])
+        for k in ("dist=beta", "dist=gaussian")
+    )
+    assert f"| pendulum | — | {beta / gauss:.2f} |" in table
+    _, md = report(sweep, threshold=-1e9)
+    assert "frames to -1e+09" in md.read_text() and "| 0 |" in md.read_text()
+
+
+def test_iqm_and_bootstrap_interval():
+    x = np.array([1.0, 2.0, 3.0, 4.0, 100.0, -50.0, 2.5, 3.5])
+    assert iqm(x) == np.mean(np.sort(x)[2:6])  # the middle half
+    low, high = bootstrap_ci(x)
+    assert low <= iqm(x) <= high and low < high
+    assert bootstrap_ci(x) == bootstrap_ci(x)  # seeded
+    assert bootstrap_ci(np.full(5, 7.0)) == (7.0, 7.0)
