@@ -47,9 +47,10 @@ def test_presets_compose_validate_and_state_their_grid(name, scale):
 
 
 def test_acer_presets_draw_the_learning_rate_log_uniformly_from_the_seed():
+    cfg = compose_config("+experiment=fig4_2_acer")
     rates = []
-    for seed in range(200):
-        cfg = compose_config("+experiment=fig4_2_acer", f"seed={seed}")
+    for seed in range(200):  # the interpolation resolves lazily, from the seed of the moment
+        cfg.seed = seed
         rates.append(cfg.algo.lr)
     assert all(1e-4 <= r <= 5e-4 for r in rates)
     again = compose_config("+experiment=fig4_2_acer", "seed=7").algo.lr
