@@ -227,12 +227,12 @@ def atv_rollouts(
             raise KeyError(f"{run}: env.id={cfg.env.id}; --rollouts draws the off-road task only")
         probe = make_env(cfg.env, num_envs=1, seed=0)
         if cfg.algo.name == "acer":
-            from beta_rl.trainers.acer import _loss, build
+            from beta_rl.trainers.acer import build, make_loss
 
             actor, value, advantage, _ = build(
                 cfg, probe.observation_spec, probe.action_spec_unbatched
             )
-            loss = _loss(cfg, actor, value, advantage)
+            loss = make_loss(cfg, actor, value, advantage)
         else:
             from beta_rl.objectives.trpo import TRPOLoss
             from beta_rl.trainers.trpo import build

@@ -371,6 +371,13 @@ def test_acer_and_trpo_run_end_to_end_on_atv(tmp_path):
         assert series["train/frames"][-1][1] == 400 and "eval/return" in series
         assert (run_dir / "checkpoints" / "last.pt").exists()
     assert (tmp_path / "acer" / "eval.gif").stat().st_size > 1000
+    # The rollout picture of trained checkpoints (one row per run).
+    from beta_rl.report import atv_rollouts
+
+    out = atv_rollouts(
+        [tmp_path / "acer", tmp_path / "trpo"], tmp_path / "rollouts.png", episodes=1
+    )
+    assert out.stat().st_size > 10_000
 
 
 def test_atv_config_errors(tmp_path):

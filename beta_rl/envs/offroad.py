@@ -528,6 +528,7 @@ class OffRoadGymEnv(gym.Env):
             self.sim.action_low.numpy(), self.sim.action_high.numpy(), dtype=np.float32
         )
         self._path: list[np.ndarray] = []
+        self._seeded = False  # the simulation's generator, seeded at the first reset
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {
@@ -539,7 +540,7 @@ class OffRoadGymEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self.sim.seed(seed)
-        elif not getattr(self, "_seeded", False):
+        elif not self._seeded:
             self.sim.seed(int(self.np_random.integers(2**31)))
         self._seeded = True
         self.sim.reset()

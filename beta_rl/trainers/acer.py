@@ -49,7 +49,7 @@ from beta_rl.trainers.common import (
     record_video,
 )
 
-__all__ = ["build", "train"]
+__all__ = ["build", "make_loss", "train"]
 
 
 @dataclass
@@ -91,7 +91,8 @@ def build(cfg: DictConfig, observation_spec, action_spec):
     return actor, value, advantage, nets.norm
 
 
-def _loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
+def make_loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
+    """The ACER loss with the options of ``cfg.algo``."""
     algo = cfg.algo
     return ACERLoss(
         actor,
@@ -136,7 +137,7 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
     probe = make_env(cfg.env, num_envs=1, seed=seed)
     actor, value, advantage, norm = build(cfg, probe.observation_spec, probe.action_spec_unbatched)
     probe.close()
-    loss = _loss(cfg, actor, value, advantage).to(device)
+    loss = make_loss(cfg, actor, value, advantage).to(device)
     average = SoftUpdate(loss, eps=float(algo.average_decay))
     actor_params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
     critic_params = [
