@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # Extra arguments for `make run`, e.g. `make run ARGS="dist=gaussian env=mountaincar"`.
 ARGS   ?=
 
-.PHONY: install install-dev run test test-all lint format clean
+.PHONY: install install-dev install-cluster run test test-all lint format clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -23,8 +23,14 @@ $(VENV)/.installed-dev: $(VENV)/.installed
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $@
 
+# The SLURM / submitit launchers (hydra/launcher=slurm); the ray one is apart: pyproject's `ray`.
+$(VENV)/.installed-cluster: $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet -e ".[cluster]"
+	touch $@
+
 install: $(VENV)/.installed
 install-dev: $(VENV)/.installed-dev
+install-cluster: $(VENV)/.installed-cluster
 
 run: install
 	$(BIN)/beta-rl $(ARGS)

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
@@ -35,7 +36,7 @@ _GROUP_OVERRIDE = re.compile(r"^[+~]?([a-z_]+)=([A-Za-z0-9_.,\-]*)$")
 _KEY_OVERRIDE = re.compile(r"^([A-Za-z_][\w]*(?:\.[\w]+)*)=")
 
 
-_FAILED_JOBS: list[str] = []  # the jobs of this process's multirun that failed
+_FAILED_JOBS: list[str] = []  # the jobs of this process's multirun that failed (see FailedJobs)
 
 
 def _job_failed(err: BaseException) -> None:
@@ -47,7 +48,31 @@ def _job_failed(err: BaseException) -> None:
     (run_dir / "FAILED").write_text("".join(traceback.format_exception(err)))
     first = str(err).splitlines()[0] if str(err) else type(err).__name__
     print(f"beta-rl: job failed ({name}): {first}; the sweep goes on", file=sys.stderr)
-    _FAILED_JOBS.append(name)
+
+
+class FailedJobs(Callback):
+    """Collects a multirun's failed jobs from their ``FAILED`` files, in the process that runs
+    the sweep: a launcher may run the jobs elsewhere (joblib workers, submitit or SLURM jobs, ray
+    tasks), where :func:`_job_failed` cannot reach this process's memory. Registered as
+    ``hydra.callbacks.failed_jobs`` in conf/config.yaml."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        self._before = self._failed_files(config)  # FAILED files of an earlier sweep, kept apart
+
+    def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
+        from omegaconf import OmegaConf
+
+        for path, mtime in sorted(self._failed_files(config).items()):
+            if self._before.get(path) == mtime:
+                continue
+            overrides = path.parent / ".hydra" / "overrides.yaml"
+            task = OmegaConf.load(overrides) if overrides.exists() else []
+            _FAILED_JOBS.append(" ".join(task) or path.parent.name)
+
+    @staticmethod
+    def _failed_files(config: DictConfig) -> dict[Path, float]:
+        sweep = Path(config.hydra.sweep.dir)
+        return {p: p.stat().st_mtime for p in sweep.glob("**/FAILED")} if sweep.is_dir() else {}
 
 
 def _fail(message: str) -> None:
@@ -142,14 +167,42 @@ def run(cfg: DictConfig) -> float:
     return summary["final_return"]
 
 
+def preflight(args: list[str]) -> None:
+    """A single run is checked before Hydra creates its run directory (and rewrites the
+    ``.hydra/`` record of a run already there): its config, device, checkpoint and environment
+    (:func:`beta_rl.train.preflight`). A multirun checks each job as it starts; other flags
+    (``--cfg``, ``--help``) are left to Hydra."""
+    if any(arg.startswith("-") for arg in args):
+        return
+    from hydra import compose, initialize_config_module
+
+    from beta_rl.train import preflight as check
+
+    run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("hydra.run.dir=")), None)
+    task = [a for a in args if not a.lstrip("+~").startswith(("hydra.", "hydra/"))]
+    try:
+        with initialize_config_module(CONFIG_PACKAGE, version_base=None):
+            cfg = compose("config", overrides=task)
+    except Exception:  # an override Hydra itself rejects: Hydra reports it as it starts
+        return
+    try:
+        check(cfg, run_dir)
+    except ConfigError as err:
+        _fail(str(err))
+
+
 def main() -> None:
     """Console-script entry point."""
     check_group_overrides(sys.argv[1:])
     check_key_overrides(sys.argv[1:])
+    preflight(sys.argv[1:])
     run()
-    if _FAILED_JOBS:
+    # FailedJobs, instantiated by Hydra from `cli.FailedJobs`, fills the `cli` module's list
+    # (under `python cli.py` this module is `__main__`, another copy).
+    failed = getattr(sys.modules.get("cli"), "_FAILED_JOBS", _FAILED_JOBS)
+    if failed:
         print(
-            f"beta-rl: {len(_FAILED_JOBS)} job(s) of the sweep failed: {'; '.join(_FAILED_JOBS)}",
+            f"beta-rl: {len(failed)} job(s) of the sweep failed: {'; '.join(failed)}",
             file=sys.stderr,
         )
         sys.exit(1)

@@ -21,6 +21,8 @@ from beta_rl.errors import ConfigError
 
 __all__ = [
     "FORMAT",
+    "RESUMABLE_CHANGES",
+    "check_resumable",
     "load_checkpoint",
     "restore_training",
     "rng_state",
@@ -60,6 +62,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         ) from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ConfigError(f"resume={path}: not a beta-rl checkpoint (expected format {FORMAT})")
+    state["path"] = str(path)
     return state
 
 
@@ -84,9 +87,11 @@ def save_training(
     optimizers: dict[str, torch.optim.Optimizer],
     counters: dict[str, int],
     keep: int = 1,
+    extra: dict[str, Any] | None = None,
 ) -> Path:
     """A trainer's checkpoint: the resolved config, the loss module's state, each optimizer's
-    state under its name, the RNG states and the counters (frames, iteration, ...).
+    state under its name, the RNG states, the counters (frames, iteration, ...) and ``extra``
+    entries (the logger's state, ACER's replay buffer).
 
     Written atomically as ``frames_<N>.pt`` beside ``path`` (``.../last.pt``), which is then
     pointed at it (a hard link swapped in by rename, where the file system allows, else a second
@@ -97,6 +102,7 @@ def save_training(
         **{name: optim.state_dict() for name, optim in optimizers.items()},
         "rng": rng_state(),
         **counters,
+        **(extra or {}),
     }
     path = Path(path)
     numbered = save_checkpoint(
@@ -115,19 +121,69 @@ def save_training(
 
 
 def restore_training(
-    path: str | Path,
+    state: str | Path | dict[str, Any],
     loss: torch.nn.Module,
     optimizers: dict[str, torch.optim.Optimizer],
     counters: tuple[str, ...],
 ) -> dict[str, int]:
-    """Load a :func:`save_training` checkpoint into ``loss`` and ``optimizers``, restore the RNG
-    states, and return the named counters."""
-    state = load_checkpoint(path)
+    """Load a :func:`save_training` checkpoint (a path, or the dict :func:`load_checkpoint`
+    returned) into ``loss`` and ``optimizers``, restore the RNG states, and return the named
+    counters. A checkpoint whose networks do not fit raises a one-line ``ConfigError``."""
+    source = state if not isinstance(state, dict) else state.get("path", "the checkpoint")
+    if not isinstance(state, dict):
+        state = load_checkpoint(state)
     missing = [k for k in ("loss", "rng", *optimizers, *counters) if k not in state]
     if missing:
-        raise ConfigError(f"resume={path}: the checkpoint lacks {', '.join(missing)}")
-    loss.load_state_dict(state["loss"])
-    for name, optim in optimizers.items():
-        optim.load_state_dict(state[name])
+        raise ConfigError(f"resume={source}: the checkpoint lacks {', '.join(missing)}")
+    try:
+        loss.load_state_dict(state["loss"])
+        for name, optim in optimizers.items():
+            optim.load_state_dict(state[name])
+    except (RuntimeError, KeyError, ValueError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(
+            f"resume={source}: the checkpoint's networks do not fit this run's config ({first})"
+        ) from None
     set_rng_state(state["rng"])
     return {k: int(state[k]) for k in counters}
+
+
+# Keys a resumed run may change: budgets, evaluation, logging, checkpointing, the device.
+RESUMABLE_CHANGES = (
+    "total_frames",
+    "resume",
+    "device",
+    "log_interval_frames",
+    "eval",
+    "logger",
+    "checkpoint",
+)
+
+
+def check_resumable(state: dict[str, Any], cfg: DictConfig) -> None:
+    """A checkpoint continues only the run that wrote it: every config value outside
+    :data:`RESUMABLE_CHANGES` must be the same, or a one-line ``ConfigError`` names the first
+    that differs. Checked before anything in the run directory is touched."""
+    saved = state.get("config")
+    if not isinstance(saved, dict):
+        raise ConfigError(f"resume={state.get('path')}: the checkpoint holds no config")
+    now = OmegaConf.to_container(cfg, resolve=True)
+    differences = sorted(  # another algorithm, task or distribution is named first
+        _differences(saved, now),  # type: ignore[arg-type]
+        key=lambda d: d[0] not in ("algo.name", "env.name", "dist.name"),
+    )
+    for key, was, new in differences:
+        if key.split(".")[0] not in RESUMABLE_CHANGES:
+            raise ConfigError(
+                f"resume={state.get('path')}: the checkpoint was written with {key}={was}, "
+                f"this run has {key}={new}; allowed: the checkpoint's config, changing only "
+                f"{', '.join(RESUMABLE_CHANGES)}"
+            )
+
+
+def _differences(a: Any, b: Any, prefix: str = ""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b), key=str):
+            yield from _differences(a.get(key), b.get(key), f"{prefix}{key}.")
+    elif a != b:
+        yield prefix.rstrip("."), a, b

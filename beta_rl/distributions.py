@@ -5,9 +5,15 @@
 * :class:`BoundedNormal` is the Gaussian policy of §3.1 (Eq. 3.1) for a bounded action space, in
   either of the two ways of clipping that §3.2 analyses (``clip="env"`` or ``clip="action"``).
 
-Both have event dimension 1: ``log_prob`` and ``entropy`` sum over the action dimensions (§4: the
-action dimensions are assumed independent). TorchRL has no scaled Beta, and its Gaussians do not
-implement §3.2's approach 2, so both are written here.
+* :class:`BetaMixture` is a mixture of K such Betas over the whole action vector, the multimodal
+  policy that §3.2 points to ("one might need to consider the use of a mixture model") and that
+  Chapter 5 names as future work ("mixtures of Beta distributions for multimodal stochastic
+  policies").
+
+All have event dimension 1: ``log_prob`` and ``entropy`` sum over the action dimensions (§4: the
+action dimensions are assumed independent; in the mixture, within each component). TorchRL has no
+scaled Beta or Beta mixture (``torch.distributions.MixtureSameFamily`` has neither bounds, a KL
+nor an entropy), and its Gaussians do not implement §3.2's approach 2, so these are written here.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import torch
 from torch import distributions as D
 from torch.distributions import constraints
 
-__all__ = ["BoundedNormal", "ScaledBeta", "CLIP_MODES"]
+__all__ = ["BetaMixture", "BoundedNormal", "ScaledBeta", "CLIP_MODES"]
 
 #: The two clipping approaches of §3.2 (see :class:`BoundedNormal`).
 CLIP_MODES = ("env", "action")
@@ -247,6 +253,168 @@ class BoundedNormal(D.Distribution):
         return self.base.entropy().sum(-1)
 
 
+class BetaMixture(D.MixtureSameFamily):
+    """A mixture of K :class:`ScaledBeta` components on ``[low, high]`` (thesis §3.2, Chapter 5).
+
+    π(a|s) = Σₖ wₖ ∏ᵢ f((aᵢ − lowᵢ)/(highᵢ − lowᵢ); αₖᵢ, βₖᵢ) / (highᵢ − lowᵢ), w = softmax(logits).
+
+    Each component is a joint distribution over the whole action vector (independent across action
+    dimensions within a component, as the Beta policy of §4), with K mixture weights per state. A
+    mixture per action dimension would need K·d weights and would still be a product over the
+    dimensions: it could not say "steer left *and* brake" rather than "left or right, and,
+    independently, brake or not", and its modes would multiply to Kᵈ. Joint components model the
+    correlated multimodal choices that a mixture is wanted for, with K modes, and ``log_prob``
+    stays one log-sum-exp over K. With K = 1 the distribution *is* the Beta policy.
+
+    ``log_prob``, ``sample``, ``mean`` and ``variance`` are ``torch.distributions``'
+    ``MixtureSameFamily``'s (exact). Added here, as they have no closed form for a mixture:
+
+    * :attr:`deterministic_sample`: the mean of the heaviest component (the Beta policy's
+      deterministic action, its mean, when K = 1). The mixture's mean can fall between two modes,
+      where a multimodal policy puts little mass; a component's mean is always inside the bounds.
+    * :attr:`mode`: the component mode at which the mixture density is highest.
+    * :meth:`entropy`: a deterministic, differentiable *lower bound*, the pairwise-distance
+      estimator of Kolchinsky & Tracey (2017, "Estimating mixture entropy with pairwise
+      distances", Entropy 19:361) with the Bhattacharyya distance:
+      Ĥ = Σᵢ wᵢ H(pᵢ) − Σᵢ wᵢ log Σⱼ wⱼ BC(pᵢ, pⱼ), BC the Bhattacharyya coefficient (closed form
+      for Betas). Exact for K = 1 and for identical components, and in the limit of components
+      that do not overlap (H(w) + Σᵢ wᵢ H(pᵢ)); never below Σᵢ wᵢ H(pᵢ). A lower bound is the safe
+      side for a bonus that the algorithms *maximize* (the entropy bonus of §4): the policy's true
+      entropy is at least what is rewarded. :meth:`entropy_upper_bound` is the same estimator with
+      the KL divergence, an upper bound. (A Monte Carlo estimate would be noisy, which TRPO's line
+      search, comparing surrogates that include the bonus, cannot use, and would need a
+      reparameterized sample that the discrete component label does not have.)
+    * KL(p‖q) between two mixtures (registered with ``torch.distributions.kl``): the matched-
+      component upper bound KL(w_p‖w_q) + Σₖ w_p,ₖ KL(p_k‖q_k) (the chain rule of the KL with the
+      component label as a latent, which only increases the divergence). Deterministic and twice
+      differentiable, as TRPO's Fisher-vector product needs; exact for K = 1, 0 for identical
+      mixtures, and, being an upper bound, it makes TRPO's trust region conservative. Component k
+      of p is matched with component k of q: old and new policies come from one network.
+
+    Args:
+        logits: unnormalized log mixture weights, shape ``[..., K]``.
+        concentration1: α, shape ``[..., K, d]``, positive.
+        concentration0: β, same shape as α, positive.
+        low: lower action bound: a scalar or shape ``[d]``.
+        high: upper action bound: a scalar or shape ``[d]``; strictly above ``low``.
+        validate_args: as for ``torch.distributions``.
+
+    Raises:
+        ValueError: for shapes that do not fit each other, or bounds as :class:`ScaledBeta`.
+    """
+
+    arg_constraints = {
+        "logits": constraints.real_vector,
+        "concentration1": constraints.positive,
+        "concentration0": constraints.positive,
+    }
+    has_rsample = False
+
+    def __init__(
+        self,
+        logits: torch.Tensor,
+        concentration1: torch.Tensor,
+        concentration0: torch.Tensor,
+        low: torch.Tensor | float = 0.0,
+        high: torch.Tensor | float = 1.0,
+        validate_args: bool | None = None,
+    ) -> None:
+        if concentration1.ndim < 2 or concentration1.shape[:-1] != logits.shape:
+            raise ValueError(
+                f"logits has shape {tuple(logits.shape)} and concentration1 "
+                f"{tuple(concentration1.shape)}: allowed are [..., K] and [..., K, action_dim]"
+            )
+        self.logits = logits
+        self.concentration1 = concentration1
+        self.concentration0 = concentration0
+        components = ScaledBeta(concentration1, concentration0, low, high, validate_args=False)
+        self.low, self.high = components.low, components.high
+        super().__init__(
+            D.Categorical(logits=logits, validate_args=False),
+            components,
+            validate_args=validate_args,
+        )
+
+    @property
+    def log_weights(self) -> torch.Tensor:
+        """log wₖ, shape ``[..., K]`` (normalized: ``log_softmax`` of the logits)."""
+        return self.mixture_distribution.logits
+
+    @property
+    def weights(self) -> torch.Tensor:
+        """wₖ, shape ``[..., K]``."""
+        return self.mixture_distribution.probs
+
+    def _component(self, values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``values[..., index, :]`` for per-component ``values`` of shape ``[..., K, d]``."""
+        index = index[..., None, None].expand(*index.shape, 1, values.shape[-1])
+        return values.gather(-2, index).squeeze(-2)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        """The mean of the heaviest component: inside the bounds, defined for every α, β (the
+        Beta policy's mean when K = 1), and on a mode's side rather than between two modes."""
+        return self._component(self.component_distribution.mean, self.logits.argmax(-1))
+
+    @property
+    def mode(self) -> torch.Tensor:
+        """The component mode (:attr:`ScaledBeta.mode`) with the highest mixture density: the
+        mixture's mode when the components are apart, an approximation when they overlap."""
+        candidates = self.component_distribution.mode.movedim(-2, 0)  # [K, ..., d]
+        best = self.log_prob(candidates).argmax(0)
+        return self._component(candidates.movedim(0, -2), best)
+
+    def entropy(self) -> torch.Tensor:
+        """The Bhattacharyya pairwise lower bound on the differential entropy (see the class
+        docstring); exact for K = 1."""
+        return self._pairwise_entropy(_pairwise_log_bhattacharyya(self.component_distribution))
+
+    def entropy_upper_bound(self) -> torch.Tensor:
+        """The pairwise-distance estimator with the KL divergence: an upper bound on the entropy
+        (Kolchinsky & Tracey 2017); exact for K = 1."""
+        c = self.component_distribution
+        pi = ScaledBeta(
+            c.concentration1[..., :, None, :],
+            c.concentration0[..., :, None, :],
+            self.low,
+            self.high,
+            validate_args=False,
+        )
+        pj = ScaledBeta(
+            c.concentration1[..., None, :, :],
+            c.concentration0[..., None, :, :],
+            self.low,
+            self.high,
+            validate_args=False,
+        )
+        return self._pairwise_entropy(-D.kl_divergence(pi, pj))
+
+    def _pairwise_entropy(self, log_similarity: torch.Tensor) -> torch.Tensor:
+        """Σᵢ wᵢ H(pᵢ) − Σᵢ wᵢ log Σⱼ wⱼ exp(−D(pᵢ, pⱼ)), given −D as ``[..., K, K]``."""
+        log_w = self.log_weights
+        inner = torch.logsumexp(log_w.unsqueeze(-2) + log_similarity, dim=-1)  # [..., K]
+        return (log_w.exp() * (self.component_distribution.entropy() - inner)).sum(-1)
+
+
+def _pairwise_log_bhattacharyya(c: ScaledBeta) -> torch.Tensor:
+    """log BC(pᵢ, pⱼ) = log ∫ √(pᵢ pⱼ) for all pairs of components, shape ``[..., K, K]``.
+
+    For Betas, BC = ∏_d B((αᵢ + αⱼ)/2, (βᵢ + βⱼ)/2) / √(B(αᵢ, βᵢ) B(αⱼ, βⱼ)) (the rescaling to
+    ``[low, high]`` cancels). Computed in float64 for the reason given in :func:`_kl_scaled_beta`,
+    clamped to ≤ 0 (Cauchy–Schwarz) against rounding, and exactly 0 on the diagonal."""
+
+    def log_beta(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return torch.lgamma(x) + torch.lgamma(y) - torch.lgamma(x + y)
+
+    a, b = c.concentration1.to(torch.float64), c.concentration0.to(torch.float64)
+    ai, aj, bi, bj = a[..., :, None, :], a[..., None, :, :], b[..., :, None, :], b[..., None, :, :]
+    log_bc = log_beta((ai + aj) / 2, (bi + bj) / 2) - (log_beta(ai, bi) + log_beta(aj, bj)) / 2
+    log_bc = log_bc.sum(-1).clamp_max(0.0)
+    k = a.shape[-2]
+    diagonal = torch.eye(k, dtype=torch.bool, device=a.device)
+    return torch.where(diagonal, torch.zeros_like(log_bc), log_bc).to(c.concentration1.dtype)
+
+
 @D.register_kl(ScaledBeta, ScaledBeta)
 def _kl_scaled_beta(p: ScaledBeta, q: ScaledBeta) -> torch.Tensor:
     """KL(p‖q) for two ScaledBetas on the same bounds: the unit-interval Betas' KL (the affine map
@@ -272,3 +440,19 @@ def _kl_scaled_beta(p: ScaledBeta, q: ScaledBeta) -> torch.Tensor:
 def _kl_bounded_normal(p: BoundedNormal, q: BoundedNormal) -> torch.Tensor:
     """KL(p‖q) of the underlying Gaussians, summed over action dimensions."""
     return D.kl_divergence(p.base, q.base).sum(-1)
+
+
+@D.register_kl(BetaMixture, BetaMixture)
+def _kl_beta_mixture(p: BetaMixture, q: BetaMixture) -> torch.Tensor:
+    """The matched-component upper bound KL(w_p‖w_q) + Σₖ w_p,ₖ KL(p_k‖q_k) on KL(p‖q) (see
+    :class:`BetaMixture`); exact when K = 1. The component KLs are :func:`_kl_scaled_beta`'s
+    (float64 inside, same-bounds check)."""
+    if p.logits.shape[-1] != q.logits.shape[-1]:
+        raise ValueError(
+            f"KL between Beta mixtures of {p.logits.shape[-1]} and {q.logits.shape[-1]} "
+            "components: the matched-component bound needs the same number K"
+        )
+    log_wp, log_wq = p.log_weights, q.log_weights
+    wp = log_wp.exp()
+    components = D.kl_divergence(p.component_distribution, q.component_distribution)  # [..., K]
+    return (wp * (log_wp - log_wq)).sum(-1) + (wp * components).sum(-1)

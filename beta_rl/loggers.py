@@ -6,23 +6,33 @@ run without the logger's own format, and a killed run keeps what it had logged.
 
 ``logger=wandb`` runs offline by default: no account and no network are needed, and the run is
 saved under ``<run_dir>/wandb``; ``wandb sync <run_dir>/wandb/offline-run-*`` uploads it later, and
-``logger.mode=online`` logs live.
+``logger.mode=online`` logs live (it checks for an API key and that the server answers before the
+run starts, and fails at once with one line otherwise: nothing waits on a network that is not
+there).
+
+A resumed run continues its logger where the checkpoint left it: the checkpoint holds the TorchRL
+logger's state (:meth:`RunLogger.state_dict`), the wandb run keeps its id, TensorBoard drops the
+events written after the checkpoint (``purge_step``), and the CSV files (ours and TorchRL's) drop
+their rows beyond the checkpoint's frame count, so no step is logged twice.
 """
 
 from __future__ import annotations
 
 import csv
+import netrc
 import os
+import socket
 import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
+from torchrl.record.loggers import TensorboardLogger
 
 from beta_rl.errors import ConfigError
 
-__all__ = ["LOGGERS", "RunLogger", "read_metrics", "run_tags"]
+__all__ = ["LOGGERS", "RunLogger", "check_logger", "read_metrics", "run_tags"]
 
 LOGGERS = ("wandb", "csv", "tensorboard", "none")
 WANDB_MODES = ("offline", "online", "disabled")
@@ -40,6 +50,8 @@ class RunLogger:
         resume_frames: a run resumed in its own directory from a checkpoint at this frame count:
             rows ``metrics.csv`` holds beyond it (logged after that checkpoint, before the run
             was stopped) are dropped, since the resumed run logs those iterations again.
+        resume_state: the checkpoint's ``logger`` entry (:meth:`state_dict`): the TorchRL
+            logger continues from it (the same wandb run, the CSV logger's counters).
     """
 
     def __init__(
@@ -49,7 +61,9 @@ class RunLogger:
         exp_name: str,
         config: DictConfig | None = None,
         resume_frames: int | None = None,
+        resume_state: Mapping[str, Any] | None = None,
     ) -> None:
+        check_logger(cfg)  # before anything in run_dir is touched
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._start = time.time()
@@ -63,7 +77,21 @@ class RunLogger:
             self._csv.writerow(["frames", "metric", "value", "wall_time"])
             self._file.flush()
         self.backend = cfg.backend
-        self.logger = _make_torchrl_logger(cfg, self.run_dir, exp_name, config)
+        saved = None
+        if resume_state and resume_state.get("backend") == self.backend:
+            saved = resume_state.get("torchrl")
+        self.logger = _make_torchrl_logger(
+            cfg, self.run_dir, exp_name, config, resume_frames, saved
+        )
+        if saved is not None:
+            self.logger.load_state_dict(saved)
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps of the logger: its backend and the TorchRL logger's state."""
+        return {
+            "backend": self.backend,
+            "torchrl": self.logger.state_dict() if self.logger is not None else None,
+        }
 
     def log(self, metrics: Mapping[str, float], frames: int) -> None:
         """Log scalars at the given frame count (the x-axis of every curve)."""
@@ -81,23 +109,27 @@ class RunLogger:
             self.logger.experiment.finish()
 
 
-def _make_torchrl_logger(cfg: DictConfig, run_dir: Path, exp_name: str, config: DictConfig | None):
+def _make_torchrl_logger(
+    cfg: DictConfig,
+    run_dir: Path,
+    exp_name: str,
+    config: DictConfig | None,
+    resume_frames: int | None = None,
+    saved: Mapping[str, Any] | None = None,
+):
     backend = cfg.backend
-    if backend not in LOGGERS:
-        raise ConfigError(f"logger.backend={backend}; allowed: {', '.join(LOGGERS)}")
     if backend == "none":
         return None
     if backend == "csv":
         from torchrl.record.loggers import CSVLogger
 
+        if resume_frames is not None:
+            for path in (run_dir / "csv" / exp_name / "scalars").rglob("*.csv"):
+                _truncate_rows(path, resume_frames, header=False)
         return CSVLogger(exp_name, log_dir=str(run_dir / "csv"))
     if backend == "tensorboard":
-        from torchrl.record.loggers import TensorboardLogger
-
-        return TensorboardLogger(exp_name, log_dir=str(run_dir / "tensorboard"))
+        return _TensorboardLogger(exp_name, str(run_dir / "tensorboard"), resume_frames)
     mode = cfg.get("mode", "offline")
-    if mode not in WANDB_MODES:
-        raise ConfigError(f"logger.mode={mode}; allowed: {', '.join(WANDB_MODES)}")
     # Offline must never touch the network or ask for an account.
     os.environ["WANDB_MODE"] = mode
     os.environ.setdefault("WANDB_SILENT", "true")
@@ -116,7 +148,74 @@ def _make_torchrl_logger(cfg: DictConfig, run_dir: Path, exp_name: str, config: 
         tags=run_tags(config, cfg.get("tags")),
         config=hparams,
         log_env_packages=False,
+        # A resumed run logs to the run its checkpoint was written by (resume="allow").
+        id=(saved or {}).get("local", {}).get("id"),
     )
+
+
+class _TensorboardLogger(TensorboardLogger):
+    """TorchRL's TensorboardLogger with ``purge_step``: a run resumed from a checkpoint at
+    ``resume_frames`` drops the events an earlier process wrote after it, so no step appears
+    twice."""
+
+    def __init__(self, exp_name: str, log_dir: str, resume_frames: int | None = None):
+        self._purge_step = None if resume_frames is None else resume_frames + 1
+        super().__init__(exp_name, log_dir=log_dir)
+
+    def _create_experiment(self):
+        from torch.utils.tensorboard import SummaryWriter
+
+        log_dir = os.path.join(self.log_dir, self.exp_name)
+        return SummaryWriter(log_dir=log_dir, purge_step=self._purge_step)
+
+
+def check_logger(cfg: DictConfig) -> None:
+    """What a logger setting needs, checked at once with a one-line ``ConfigError``: a known
+    backend and wandb mode, the tensorboard package, and for ``logger.mode=online`` an API key
+    and a server that answers."""
+    backend = cfg.backend
+    if backend not in LOGGERS:
+        raise ConfigError(f"logger.backend={backend}; allowed: {', '.join(LOGGERS)}")
+    if backend == "tensorboard":
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise ConfigError(
+                "logger=tensorboard: the tensorboard package is not installed "
+                "(pip install tensorboard); allowed here: wandb, csv, none"
+            ) from None
+    if backend == "wandb":
+        mode = cfg.get("mode", "offline")
+        if mode not in WANDB_MODES:
+            raise ConfigError(f"logger.mode={mode}; allowed: {', '.join(WANDB_MODES)}")
+        if mode == "online":
+            _check_wandb_online()
+
+
+def _check_wandb_online(timeout: float = 5.0) -> None:
+    """``logger.mode=online`` needs an API key and a server that answers: check both now, in a
+    few seconds at most, rather than let wandb prompt for a login or retry for minutes."""
+    base = os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai")
+    host = base.split("://", 1)[-1].split("/", 1)[0]
+    name, _, port = host.partition(":")
+    key = os.environ.get("WANDB_API_KEY")
+    if not key:
+        try:
+            key = (netrc.netrc().authenticators(name) or (None, None, None))[2]
+        except (OSError, netrc.NetrcParseError):
+            key = None
+    if not key:
+        raise ConfigError(
+            f"logger.mode=online: no wandb API key for {base} (run `wandb login` or set "
+            "WANDB_API_KEY); allowed without an account: logger.mode=offline, disabled"
+        )
+    try:
+        socket.create_connection((name, int(port or 443)), timeout=timeout).close()
+    except OSError as err:
+        raise ConfigError(
+            f"logger.mode=online: cannot reach {base} ({type(err).__name__}); allowed "
+            "without a network: logger.mode=offline (then `wandb sync`), disabled"
+        ) from None
 
 
 def run_tags(config: DictConfig | None, extra=None) -> list[str]:
@@ -134,10 +233,17 @@ def run_tags(config: DictConfig | None, extra=None) -> list[str]:
 
 
 def _truncate_metrics(path: Path, frames: int) -> None:
-    """Keep the rows of ``path`` logged at or before ``frames`` (atomically rewritten)."""
+    """Keep the rows of ``metrics.csv`` logged at or before ``frames``."""
+    _truncate_rows(path, frames, header=True)
+
+
+def _truncate_rows(path: Path, frames: int, header: bool) -> None:
+    """Keep the rows of a CSV file whose first column (frames) is at most ``frames``, rewriting
+    it atomically."""
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
-    kept = [rows[0]] + [r for r in rows[1:] if r and int(float(r[0])) <= frames]
+    head, body = (rows[:1], rows[1:]) if header else ([], rows)
+    kept = head + [r for r in body if r and int(float(r[0])) <= frames]
     if len(kept) == len(rows):
         return
     tmp = path.with_name(path.name + ".tmp")

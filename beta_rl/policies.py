@@ -1,21 +1,26 @@
 """Distribution heads and the actor factory.
 
-A network ends in a linear layer with ``2·d`` outputs (d = action dimension); a head turns those
-into the distribution's parameters (§4: "the last two layers output two |A|-dimensional real
-vectors"), and :func:`make_actor` wraps network + head in a TorchRL ``ProbabilisticActor`` whose
-output TensorDict holds the parameters, the action and its log-prob, so that a loss can rebuild the
-behaviour distribution from stored data.
+A network ends in a linear layer with ``2·d`` outputs (d = action dimension; ``K·(1 + 2·d)`` for a
+mixture of K Betas, see :func:`head_size`); a head turns those into the distribution's parameters
+(§4: "the last two layers output two |A|-dimensional real vectors"), and :func:`make_actor` wraps
+network + head in a TorchRL ``ProbabilisticActor`` whose output TensorDict holds the parameters,
+the action and its log-prob, so that a loss can rebuild the behaviour distribution from stored
+data.
 
 Parameter keys in the TensorDict:
 
-=================  ===================  ==================================================
-``dist``           keys                 distribution
-=================  ===================  ==================================================
-beta               ``alpha``, ``beta``  :class:`~beta_rl.distributions.ScaledBeta`
-gaussian           ``loc``, ``scale``   :class:`~beta_rl.distributions.BoundedNormal`
-tanh_normal        ``loc``, ``scale``   ``torchrl.modules.TanhNormal``
-truncated_normal   ``loc``, ``scale``   ``torchrl.modules.TruncatedNormal``
-=================  ===================  ==================================================
+=================  ===============================  =============================================
+``dist``           keys                             distribution
+=================  ===============================  =============================================
+beta               ``alpha``, ``beta``              :class:`~beta_rl.distributions.ScaledBeta`
+beta_mixture       ``logits``, ``alpha``, ``beta``  :class:`~beta_rl.distributions.BetaMixture`
+gaussian           ``loc``, ``scale``               :class:`~beta_rl.distributions.BoundedNormal`
+tanh_normal        ``loc``, ``scale``               ``torchrl.modules.TanhNormal``
+truncated_normal   ``loc``, ``scale``               ``torchrl.modules.TruncatedNormal``
+=================  ===============================  =============================================
+
+``alpha`` and ``beta`` are ``[..., d]`` for ``beta`` and ``[..., K, d]`` for ``beta_mixture``, whose
+``logits`` are ``[..., K]``.
 """
 
 from __future__ import annotations
@@ -30,13 +35,31 @@ from torch.nn import functional as F
 from torchrl.data import Bounded, TensorSpec
 from torchrl.modules import ProbabilisticActor, TanhNormal, TruncatedNormal
 
-from beta_rl.distributions import CLIP_MODES, BoundedNormal, ScaledBeta
+from beta_rl.distributions import CLIP_MODES, BetaMixture, BoundedNormal, ScaledBeta
 from beta_rl.errors import ConfigError
 from beta_rl.models import Chain
 
-__all__ = ["DISTS", "SIGMA_MODES", "BetaHead", "GaussianHead", "make_actor", "param_keys"]
+__all__ = [
+    "ALL_DISTS",
+    "DISTS",
+    "MIXTURE_DISTS",
+    "SIGMA_MODES",
+    "BetaHead",
+    "BetaMixtureHead",
+    "GaussianHead",
+    "head_size",
+    "make_actor",
+    "param_keys",
+]
 
+#: The distributions with two ``d``-dimensional parameter vectors (a ``2·d``-output network).
 DISTS = ("beta", "gaussian", "tanh_normal", "truncated_normal")
+#: Mixtures (Chapter 5's future work): more parameters per action dimension, see :func:`head_size`.
+MIXTURE_DISTS = ("beta_mixture",)
+#: Every ``dist`` option.
+ALL_DISTS = (*DISTS, *MIXTURE_DISTS)
+#: K of ``dist=beta_mixture`` when a config does not say (``conf/dist/beta_mixture.yaml``).
+DEFAULT_COMPONENTS = 2
 SIGMA_MODES = ("softplus", "tanh")
 #: Lower bound of σ for ``sigma=tanh`` (§4.2: "σ ranging from 1e-4 to h").
 SIGMA_MIN = 1e-4
@@ -50,6 +73,45 @@ class BetaHead(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         a, b = x.chunk(2, dim=-1)
         return F.softplus(a) + 1.0, F.softplus(b) + 1.0
+
+
+class BetaMixtureHead(nn.Module):
+    """Mixture logits and α, β = softplus(x) + 1 (§4) for each of K joint Beta components.
+
+    The ``K·(1 + 2·d)`` inputs are read as ``[logits (K) | α pre-activations (K·d) | β (K·d)]``.
+    Component k's pre-activations are shifted by ``+oₖ`` (α) and ``−oₖ`` (β), with
+    oₖ = ``spread``·(2k/(K − 1) − 1), a fixed offset from −spread to +spread: without it a
+    network whose last layer starts at 0 (as :func:`~beta_rl.models.linear_readout` does) would
+    start with K identical components, whose gradients are identical too, so they could never
+    part. With it, component 0 starts skewed towards ``low`` and component K − 1 towards ``high``
+    (means ≈ 0.36 and 0.64 of the range for K = 2 and ``spread`` = 1), the mixture symmetric about
+    the centre; the network's own bias can undo the offset. K = 1: no offset, :class:`BetaHead`.
+
+    Args:
+        components: K ≥ 1.
+        action_dim: d.
+        spread: the largest offset (1.0).
+    """
+
+    def __init__(self, components: int, action_dim: int, spread: float = 1.0) -> None:
+        super().__init__()
+        self.components, self.action_dim = components, action_dim
+        offset = (
+            spread * torch.linspace(-1.0, 1.0, components) if components > 1 else torch.zeros(1)
+        )
+        self.register_buffer("offset", offset[:, None])  # [K, 1]: the same for every dimension
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        k, d = self.components, self.action_dim
+        if x.shape[-1] != k * (1 + 2 * d):
+            raise ValueError(
+                f"BetaMixtureHead got {x.shape[-1]} inputs; K={k} components in d={d} dimensions "
+                f"need K·(1 + 2·d) = {k * (1 + 2 * d)} (see head_size)"
+            )
+        logits, a, b = x.split([k, k * d, k * d], dim=-1)
+        a = a.unflatten(-1, (k, d)) + self.offset
+        b = b.unflatten(-1, (k, d)) - self.offset
+        return logits, F.softplus(a) + 1.0, F.softplus(b) + 1.0
 
 
 class GaussianHead(nn.Module):
@@ -84,9 +146,39 @@ class GaussianHead(nn.Module):
         return loc, scale
 
 
-def param_keys(dist: str) -> tuple[str, str]:
-    """The TensorDict keys of a distribution's two parameter vectors."""
+def param_keys(dist: str) -> tuple[str, ...]:
+    """The TensorDict keys of a distribution's parameter tensors (see the module docstring)."""
+    if dist == "beta_mixture":
+        return ("logits", "alpha", "beta")
     return ("alpha", "beta") if dist == "beta" else ("loc", "scale")
+
+
+def _components(value: Any) -> int:
+    """``dist.components`` as a positive int, or a one-line ``ConfigError``."""
+    ok = isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(value, float) and value.is_integer():
+        ok, value = True, int(value)
+    if not ok or value < 1:
+        raise ConfigError(f"dist.components={value}: must be an integer >= 1")
+    return value
+
+
+def head_size(dist_cfg: Mapping[str, Any], action_dim: int) -> int:
+    """The number of network outputs the head of a ``dist`` config reads: ``2·d``, or
+    ``K·(1 + 2·d)`` for ``beta_mixture`` (K logits, then K·d α and K·d β pre-activations).
+
+    Args:
+        dist_cfg: a ``dist`` config group (``name``, and ``components`` for a mixture), or any
+            mapping with those keys.
+        action_dim: d.
+
+    Raises:
+        ConfigError: for a mixture whose ``components`` is not a positive integer.
+    """
+    if dist_cfg["name"] == "beta_mixture":
+        k = _components(dist_cfg.get("components", DEFAULT_COMPONENTS))
+        return k * (1 + 2 * action_dim)
+    return 2 * action_dim
 
 
 def action_bounds(action_spec: TensorSpec, dist: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -94,7 +186,8 @@ def action_bounds(action_spec: TensorSpec, dist: str) -> tuple[torch.Tensor, tor
     if not isinstance(action_spec, Bounded) or not action_spec.domain == "continuous":
         raise ConfigError(
             f"dist={dist} needs a bounded continuous action space; this environment's action spec "
-            f"is {type(action_spec).__name__}"
+            f"is {type(action_spec).__name__}; allowed: environments with Box actions of finite "
+            "bounds"
         )
     low = action_spec.space.low.reshape(-1, action_spec.shape[-1])[0]
     high = action_spec.space.high.reshape(-1, action_spec.shape[-1])[0]
@@ -114,27 +207,30 @@ def make_actor(
     clip: str = "env",
     sigma: str = "softplus",
     in_keys: list[str] | None = None,
+    components: int = DEFAULT_COMPONENTS,
 ) -> ProbabilisticActor:
-    """Build a ``ProbabilisticActor`` for one of :data:`DISTS`.
+    """Build a ``ProbabilisticActor`` for one of :data:`ALL_DISTS`.
 
     Args:
-        network: maps the observation(s) to ``2·d`` real outputs (d = action dimension).
+        network: maps the observation(s) to :func:`head_size` real outputs (``2·d``, d = action
+            dimension; ``K·(1 + 2·d)`` for ``beta_mixture``).
         action_spec: the environment's (bounded, continuous) action spec; gives the bounds.
-        dist: one of :data:`DISTS`.
+        dist: one of :data:`ALL_DISTS`.
         clip: for ``dist="gaussian"``, the §3.2 approach: ``"env"`` (1) or ``"action"`` (2).
         sigma: for Gaussian-like dists, ``"softplus"`` (σ² = softplus, §4) or ``"tanh"`` (§4.2).
         in_keys: the TensorDict keys the network reads; default ``["observation"]``.
+        components: K, for ``dist="beta_mixture"``.
 
     Returns:
         An actor writing the parameter keys (:func:`param_keys`), ``action`` and
-        ``action_log_prob``; it samples by default and uses ``deterministic_sample`` (the mean)
-        under ``ExplorationType.DETERMINISTIC``.
+        ``action_log_prob``; it samples by default and uses ``deterministic_sample`` (the mean;
+        for a mixture the heaviest component's mean) under ``ExplorationType.DETERMINISTIC``.
 
     Raises:
         ConfigError: for an unknown option, or an action space the distribution cannot serve.
     """
-    if dist not in DISTS:
-        raise ConfigError(f"dist={dist}; allowed: {', '.join(DISTS)}")
+    if dist not in ALL_DISTS:
+        raise ConfigError(f"dist={dist}; allowed: {', '.join(ALL_DISTS)}")
     if clip not in CLIP_MODES:
         raise ConfigError(f"dist.clip={clip}; allowed: {', '.join(CLIP_MODES)}")
     if sigma not in SIGMA_MODES:
@@ -146,6 +242,10 @@ def make_actor(
         head: nn.Module = BetaHead()
         dist_class: type = ScaledBeta
         dist_in_keys = {"concentration1": keys[0], "concentration0": keys[1]}
+    elif dist == "beta_mixture":
+        head = BetaMixtureHead(_components(components), low.shape[-1])
+        dist_class = BetaMixture
+        dist_in_keys = {"logits": keys[0], "concentration1": keys[1], "concentration0": keys[2]}
     else:
         dist_in_keys = {"loc": keys[0], "scale": keys[1]}
         if dist == "tanh_normal":

@@ -14,14 +14,15 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from beta_rl.checkpoint import LAST, load_checkpoint
+from beta_rl.checkpoint import LAST, check_resumable, load_checkpoint
+from beta_rl.envs import make_env
 from beta_rl.envs.offroad import GYM_ID as OFFROAD_ID
 from beta_rl.errors import ConfigError
-from beta_rl.loggers import LOGGERS, RunLogger
+from beta_rl.loggers import LOGGERS, RunLogger, check_logger
 from beta_rl.models import MODELS
-from beta_rl.policies import DISTS
+from beta_rl.policies import ALL_DISTS, CLIP_MODES, SIGMA_MODES, action_bounds
 
-__all__ = ["resolve_device", "train", "validate"]
+__all__ = ["preflight", "resolve_device", "train", "validate"]
 
 ALGOS = ("ac", "trpo", "acer")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
@@ -84,8 +85,12 @@ def validate(cfg: DictConfig) -> None:
     device = _get(cfg, "device")
     if not isinstance(device, str) or not _DEVICE.match(device):
         raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
-    if _get(cfg, "dist.name") not in DISTS:
-        raise ConfigError(f"dist.name={cfg.dist.name}; allowed: {', '.join(DISTS)}")
+    dist = _get(cfg, "dist.name")
+    if dist not in ALL_DISTS:
+        raise ConfigError(f"dist.name={dist}; allowed: {', '.join(ALL_DISTS)}")
+    for key, allowed in (("clip", CLIP_MODES), ("sigma", SIGMA_MODES)):
+        if cfg.dist.get(key) is not None and cfg.dist[key] not in allowed:
+            raise ConfigError(f"dist.{key}={cfg.dist[key]}; allowed: {', '.join(allowed)}")
     if _get(cfg, "logger.backend") not in LOGGERS:
         raise ConfigError(f"logger.backend={cfg.logger.backend}; allowed: {', '.join(LOGGERS)}")
     algo = _get(cfg, "algo.name")
@@ -93,6 +98,14 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"algo.name={algo}; allowed: {', '.join(ALGOS)}")
     if _get(cfg, "model.name") not in MODELS:
         raise ConfigError(f"model={cfg.model.name}; allowed: {', '.join(MODELS)}")
+    if dist == "beta_mixture":
+        _integer(cfg, "dist.components", 1)
+        if algo == "acer":
+            raise ConfigError(
+                "algo=acer with dist=beta_mixture: ACER's trust region works on the gradients of "
+                "the exact KL with respect to the distribution statistics, and a Beta mixture has "
+                "only a bound on its KL; allowed with dist=beta_mixture: algo=ac, algo=trpo"
+            )
     if algo == "ac" and _get(cfg, "env.id") == OFFROAD_ID:
         raise ConfigError(
             "algo=ac with env=atv: the §4.1 actor-critic uses RBF features of a state vector and "
@@ -139,14 +152,10 @@ def validate(cfg: DictConfig) -> None:
             _number(cfg, f"algo.{key}", 0.0)
         _number(cfg, "algo.accept_ratio", 0.0, open_low=False)
     resume = cfg.get("resume")
-    if resume is not None and resume != "auto":
-        if algo == "ac":
-            raise ConfigError(
-                "resume: the §4.1 actor-critic keeps no checkpoints; allowed: trpo, acer"
-            )
-        if not Path(str(resume)).is_file():
-            raise ConfigError(f"resume={resume}: no such checkpoint file; allowed: a path or auto")
+    if resume is not None and resume != "auto" and not Path(str(resume)).is_file():
+        raise ConfigError(f"resume={resume}: no such checkpoint file; allowed: a path or auto")
     _integer(cfg, "checkpoint.keep", 1)
+    _number(cfg, "checkpoint.replay_mb", 0.0, open_low=False)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -166,6 +175,36 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def preflight(cfg: DictConfig, run_dir: str | Path | None = None) -> dict[str, Any] | None:
+    """Every check a run can fail before it writes anything, so that bad input never costs data
+    already in ``run_dir``: the config's values (:func:`validate`), the device, the logger
+    (:func:`~beta_rl.loggers.check_logger`: wandb online needs an account and a network), the
+    checkpoint to resume from (``resume=PATH``, or ``resume=auto``: ``run_dir``'s newest, if any)
+    and whether it fits this config, and the environment (its id, its ``kwargs``, an ATV map
+    file, an action space the distribution fits).
+
+    Returns:
+        The loaded checkpoint to resume from, or ``None`` for a fresh start.
+    """
+    validate(cfg)
+    resolve_device(cfg.device)
+    check_logger(cfg.logger)
+    resume = cfg.get("resume")
+    if resume == "auto":
+        last = Path(run_dir) / "checkpoints" / LAST if run_dir is not None else None
+        resume = str(last) if last is not None and last.is_file() else None
+    state = None
+    if resume:
+        state = load_checkpoint(resume)
+        check_resumable(state, cfg)
+    env = make_env(cfg.env, num_envs=1)
+    try:
+        action_bounds(env.action_spec_unbatched, cfg.dist.name)  # the dist fits the actions
+    finally:
+        env.close()
+    return state
+
+
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     """Train one configuration and write its metrics, learning curve and summary to ``run_dir``.
 
@@ -173,28 +212,33 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         ``final_return`` (the last deterministic evaluation), ``frames``, ``wall_time`` (s) and
         ``run_dir``.
     """
-    validate(cfg)
     run_dir = Path(run_dir)
+    auto = cfg.get("resume") == "auto"
+    state = preflight(cfg, run_dir)
     device = resolve_device(cfg.device)
     trainer = _trainer(cfg.algo.name)
     seed_everything(int(cfg.seed))
     name = f"{cfg.algo.name}-{cfg.dist.name}-{cfg.env.name}-s{cfg.seed}"
-    resume_frames = None
-    if cfg.get("resume") == "auto":  # the run directory's newest checkpoint, if there is one
-        last = run_dir / "checkpoints" / LAST
-        cfg.resume = str(last) if last.is_file() else None
+    if auto:  # the run directory's newest checkpoint, if there is one
+        cfg.resume = state["path"] if state else None
         print(
-            f"beta-rl: resume=auto: continuing from {last}"
-            if last.is_file()
+            f"beta-rl: resume=auto: continuing from {cfg.resume}"
+            if state
             else f"beta-rl: resume=auto: no checkpoint in {run_dir}, starting afresh",
             file=sys.stderr,
         )
-    if cfg.get("resume"):
-        resume_frames = int(load_checkpoint(cfg.resume).get("frames", 0))
-    logger = RunLogger(cfg.logger, run_dir, name, cfg, resume_frames=resume_frames)
+    resume_frames = int(state.get("frames", 0)) if state else None
+    logger = RunLogger(
+        cfg.logger,
+        run_dir,
+        name,
+        cfg,
+        resume_frames=resume_frames,
+        resume_state=state.get("logger") if state else None,
+    )
     start = time.perf_counter()
     try:
-        result = trainer(cfg, device, logger, run_dir)
+        result = trainer(cfg, device, logger, run_dir, state)
     finally:
         logger.close()
     from beta_rl.report import plot_learning_curve

@@ -12,7 +12,7 @@ seed: 0                            # seeds torch, numpy, the environments and th
 total_frames: ${env.total_frames}  # environment steps to train for (the env's default budget)
 device: auto                       # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N
 log_interval_frames: 2000          # log training metrics every this many frames (ac, acer)
-resume: null                       # a checkpoint to continue from (trpo, acer), or auto: this run
+resume: null                       # a checkpoint to continue from, or auto: this run
                                    # directory's newest if any (set hydra.run.dir), else a fresh start
 replay_ratio: 4                    # acer: Poisson mean of off-policy updates per on-policy one
                                    # (0: on-policy ACER; the thesis: 8 on MuJoCo, 0.25/1/4 on ATV)
@@ -20,6 +20,8 @@ replay_ratio: 4                    # acer: Poisson mean of off-policy updates pe
 checkpoint:
   every_iterations: 10  # write <run_dir>/checkpoints/last.pt every this many iterations and at the end
   keep: 2               # numbered checkpoints kept beside it (checkpoints/frames_<N>.pt)
+  replay_mb: 256        # acer: checkpoints hold the replay buffer while it is at most this many
+                        # MB (0: never; a resumed run without it refills the buffer first)
 
 eval:
   interval_frames: 10000  # evaluate the deterministic policy (mean action) every this many frames
@@ -34,3 +36,6 @@ hydra:
     subdir: ${hydra.job.num}_${algo.name}_${dist.name}_${env.name}_s${seed}
   job:
     chdir: false
+  callbacks:
+    failed_jobs:             # a multirun's failed jobs, from their FAILED files, whatever the
+      _target_: cli.FailedJobs  # launcher (joblib workers, SLURM jobs): the command exits 1

@@ -124,5 +124,7 @@ def test_acer_refuses_a_trpo_checkpoint_in_one_line(tmp_path):
     )
     train(trpo, tmp_path / "trpo")
     ckpt = tmp_path / "trpo" / "checkpoints" / "last.pt"
-    with pytest.raises(ConfigError, match=r"the checkpoint lacks optim, updates$"):
+    with pytest.raises(
+        ConfigError, match=r"written with algo.name=trpo, this run has algo.name=acer"
+    ):
         train(compose_config(*TINY, "env=pendulum", f"resume={ckpt}"), tmp_path / "acer")

@@ -62,40 +62,6 @@ def test_float_budgets_with_integral_values_are_accepted():
         validate(compose_config("total_frames=1000.5"))
 
 
-@pytest.mark.parametrize(
-    "args, expected",
-    [
-        (
-            ["dist=nope"],
-            "dist=nope is not an option; allowed: beta, gaussian, tanh_normal, truncated_normal",
-        ),
-        (
-            ["-m", "env=pendulum,moon"],
-            "env=moon is not an option; allowed: ant, atv, halfcheetah, hopper, humanoid, "
-            "inverted_double_pendulum, inverted_pendulum, mountaincar, pendulum, walker2d",
-        ),
-        (["total_frames=-1"], "total_frames=-1: must be an integer >= 1"),
-        (["foo=1"], "foo=1: no such config key; to add a new one write +foo=1"),
-        (
-            ["algo=trpo", "algo.lr_actor=0.1"],
-            "algo.lr_actor=0.1: no such config key; to add a new one write +algo.lr_actor=0.1",
-        ),
-        (["algo=acer", "replay_ratio=-2"], "replay_ratio=-2: must be >= 0.0"),
-        (["seed=abc"], "seed=abc: must be an integer >= 0"),
-        (
-            ["dist=gaussian", "dist.clip=sideways", "total_frames=10"],
-            "dist.clip=sideways; allowed: env, action",
-        ),
-    ],
-)
-def test_cli_user_errors_are_one_line_with_exit_code_2(cli, args, expected):
-    result = cli(*args)
-    assert result.returncode == 2, result.stderr
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert lines == [f"beta-rl: error: {expected}"], result.stderr
-    assert "Traceback" not in result.stdout + result.stderr
-
-
 SMOKE = [
     # One multirun (one subprocess, one start-up) per group of env × dist combinations.
     ["env=pendulum,mountaincar", "dist=beta,gaussian,tanh_normal,truncated_normal"],

@@ -43,6 +43,7 @@ def test_scaled_beta_matches_scipy(seed):
 def test_scaled_beta_float32_matches_scipy():
     a, b, low, high = (t.float() for t in random_beta(11))
     d = ScaledBeta(a, b, low, high)
+    torch.manual_seed(0)  # the sample, not the suite's order, decides how close x comes to a bound
     x = d.sample((4,))
     ref = scipy_beta(a.double(), b.double(), low.double(), high.double())
     np.testing.assert_allclose(

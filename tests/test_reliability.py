@@ -58,6 +58,7 @@ RUNS = {
     ),
     "ac": ("algo=ac", "algo.num_envs=2", "total_frames=2000"),
 }
+EVAL_EVERY = {"ac": 100, "trpo": 100000, "acer": 100000}  # the actor-critic checkpoints at evals
 
 
 @pytest.mark.parametrize("algo", sorted(RUNS))
@@ -68,16 +69,13 @@ def test_a_nan_stops_the_run_naming_the_iteration_and_the_last_good_checkpoint(t
         "logger=csv",
         "eval.episodes=1",
         "checkpoint.every_iterations=1",
-        "eval.interval_frames=100000",
+        f"eval.interval_frames={EVAL_EVERY[algo]}",
     )
     with pytest.raises(TrainingDiverged, match=r"iteration \d+: .* is not finite") as err:
         train(cfg, tmp_path)
     message = str(err.value)
     assert "\n" not in message
     ckpt = tmp_path / "checkpoints" / "last.pt"
-    if algo == "ac":  # the §4.1 actor-critic keeps no checkpoints
-        assert "no checkpoint had been written yet" in message
-        return
     assert str(ckpt) in message
     state = load_checkpoint(ckpt)  # intact, and from before the first NaN reward
     assert 0 < state["frames"] <= 2 * NAN_AFTER + 100
@@ -155,6 +153,7 @@ def test_the_same_seed_gives_identical_metrics(tmp_path, algo):
 
 
 KILL = {
+    "ac": ("algo=ac", "algo.num_envs=4", "total_frames=20000"),
     "trpo": (
         "algo=trpo",
         "algo.num_workers=1",
@@ -220,7 +219,21 @@ def test_a_run_killed_with_sigkill_resumes_to_its_budget(tmp_path, algo):
         frames = [f for f, _ in points]
         assert frames == sorted(set(frames)), key  # strictly increasing: no iteration twice
     assert len(list((run_dir / "checkpoints").glob("frames_*.pt"))) == 2
-    assert load_checkpoint(last)["frames"] >= budget
+    state = load_checkpoint(last)
+    assert state["frames"] >= budget
+    # TorchRL's own CSV logger continued too: no step written twice in its files.
+    scalars = list((run_dir / "csv").rglob("scalars/**/*.csv"))
+    assert scalars
+    for path in scalars:
+        steps = [int(float(row.split(",")[0])) for row in path.read_text().splitlines() if row]
+        assert steps == sorted(set(steps)), path
+    assert state["logger"]["backend"] == "csv"
+    if algo == "acer":  # the replay buffer travels with the checkpoint (it is well below 256 MB)
+        from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+        buffer = ReplayBuffer(storage=LazyTensorStorage(1))
+        buffer.load_state_dict(state["replay"])
+        assert len(buffer) > 0
 
 
 def test_resuming_in_place_drops_the_rows_logged_after_the_checkpoint(tmp_path):
@@ -253,3 +266,102 @@ def test_dashboard_tags_name_algo_dist_env_and_replay_ratio():
         "paper",
     ]
     assert run_tags(compose_config("algo=trpo")) == ["algo=trpo", "dist=beta", "env=pendulum"]
+
+
+@pytest.mark.parametrize("backend", ["csv", "tensorboard", "wandb"])
+def test_a_resumed_logger_continues_where_its_checkpoint_left_off(tmp_path, backend):
+    """Steps 100, 200, 300 logged, a checkpoint at 200, then the run resumed from it logs 300
+    again: every backend ends with one value per step, the resumed one at 300 (wandb: the same
+    run id, so `wandb sync` puts both processes into one run)."""
+    from omegaconf import OmegaConf
+
+    from beta_rl.loggers import RunLogger
+
+    cfg = OmegaConf.create({"backend": backend, "mode": "offline", "project": "t"})
+    logger = RunLogger(cfg, tmp_path, "x")
+    for frames in (100, 200, 300):
+        logger.log({"loss": frames / 100}, frames)
+        if frames == 200:
+            saved = logger.state_dict()
+    logger.close()
+    logger = RunLogger(cfg, tmp_path, "x", resume_frames=200, resume_state=saved)
+    logger.log({"loss": 30.0}, 300)
+    if backend == "wandb":
+        assert logger.logger.experiment.id == saved["torchrl"]["local"]["id"]
+    logger.close()
+    expected = [(100, 1.0), (200, 2.0), (300, 30.0)]
+    assert read_metrics(tmp_path)["loss"] == expected
+    if backend == "csv":
+        rows = (tmp_path / "csv" / "x" / "scalars" / "loss.csv").read_text().split()
+        assert [tuple(map(float, r.split(","))) for r in rows] == expected
+    if backend == "tensorboard":
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        events = EventAccumulator(str(tmp_path / "tensorboard" / "x"))
+        events.Reload()
+        assert [(e.step, e.value) for e in events.Scalars("loss")] == expected
+    if backend == "wandb":
+        runs = list((tmp_path / "wandb").glob("offline-run-*"))
+        assert len(runs) == 2 and len({r.name.rsplit("-", 1)[1] for r in runs}) == 1
+
+
+LOGGER_SETTINGS = {
+    "csv": {"backend": "csv"},
+    "tensorboard": {"backend": "tensorboard"},
+    "none": {"backend": "none"},
+    "wandb-offline": {"backend": "wandb", "mode": "offline", "project": "t"},
+    "wandb-disabled": {"backend": "wandb", "mode": "disabled", "project": "t"},
+}
+
+
+@pytest.fixture
+def no_wandb_account(tmp_path, monkeypatch):
+    """No API key anywhere: no WANDB_API_KEY, and a home without a ~/.netrc."""
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("NETRC", str(tmp_path / "home" / ".netrc"))
+
+
+@pytest.mark.parametrize("setting", sorted(LOGGER_SETTINGS))
+def test_every_logger_setting_works_without_an_account_or_network(
+    tmp_path, setting, no_wandb_account
+):
+    from omegaconf import OmegaConf
+
+    from beta_rl.loggers import RunLogger
+
+    logger = RunLogger(OmegaConf.create(LOGGER_SETTINGS[setting]), tmp_path / "run", "x")
+    logger.log({"loss": 1.0}, 10)
+    logger.close()
+    assert read_metrics(tmp_path / "run")["loss"] == [(10, 1.0)]
+
+
+@pytest.mark.parametrize(
+    "key, base, expected",
+    [
+        (None, None, "logger.mode=online: no wandb API key for https://api.wandb.ai"),
+        ("0" * 40, "http://127.0.0.1:9", "logger.mode=online: cannot reach http://127.0.0.1:9"),
+    ],
+    ids=["no-account", "no-network"],
+)
+def test_online_wandb_fails_at_once_with_one_line(
+    tmp_path, monkeypatch, no_wandb_account, key, base, expected
+):
+    """logger.mode=online without an account, or without a server that answers, stops before
+    wandb is started (which would prompt for a login, or retry for minutes)."""
+    from omegaconf import OmegaConf
+
+    from beta_rl.errors import ConfigError
+    from beta_rl.loggers import RunLogger
+
+    if key:
+        monkeypatch.setenv("WANDB_API_KEY", key)
+    if base:
+        monkeypatch.setenv("WANDB_BASE_URL", base)
+    cfg = OmegaConf.create({"backend": "wandb", "mode": "online", "project": "t"})
+    with pytest.raises(ConfigError) as err:
+        RunLogger(cfg, tmp_path / "run", "x")
+    message = str(err.value)
+    assert message.startswith(expected) and "\n" not in message
+    assert "allowed" in message and "offline" in message
+    assert not (tmp_path / "run" / "wandb").exists()

@@ -11,7 +11,7 @@ from torchrl.data import Bounded
 from torchrl.modules import ValueOperator
 
 from beta_rl.objectives.trpo import TRPOLoss, conjugate_gradient, fisher_vector_product, mean_kl
-from beta_rl.policies import make_actor
+from beta_rl.policies import head_size, make_actor
 
 
 @pytest.mark.parametrize("n", [1, 5, 40])
@@ -28,7 +28,8 @@ def test_conjugate_gradient_solves_spd_systems(n):
 def tiny(dist: str, obs_dim: int = 3, act_dim: int = 2, batch: int = 256, seed: int = 0):
     torch.manual_seed(seed)
     spec = Bounded(low=-torch.ones(act_dim), high=2 * torch.ones(act_dim), shape=(act_dim,))
-    net = nn.Sequential(nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 2 * act_dim))
+    out = head_size({"name": dist}, act_dim)
+    net = nn.Sequential(nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, out))
     actor = make_actor(net, spec, dist)
     critic = ValueOperator(
         nn.Sequential(nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 1)), in_keys=["observation"]
@@ -41,8 +42,9 @@ def tiny(dist: str, obs_dim: int = 3, act_dim: int = 2, batch: int = 256, seed: 
     return actor, critic, td
 
 
-@pytest.mark.parametrize("dist", ["beta", "gaussian"])
+@pytest.mark.parametrize("dist", ["beta", "gaussian", "beta_mixture"])
 def test_fisher_vector_product_is_the_kl_hessian(dist):
+    """For the mixture: the Hessian of its KL bound (what TRPO constrains)."""
     actor, critic, td = tiny(dist, batch=32)
     loss = TRPOLoss(actor, critic)
     params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
@@ -73,7 +75,9 @@ def test_fisher_vector_product_is_the_kl_hessian(dist):
     torch.testing.assert_close(got, hessian @ v + damping * v, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("dist", ["beta", "gaussian", "tanh_normal", "truncated_normal"])
+@pytest.mark.parametrize(
+    "dist", ["beta", "gaussian", "tanh_normal", "truncated_normal", "beta_mixture"]
+)
 def test_one_step_respects_the_trust_region_and_improves(dist):
     actor, critic, td = tiny(dist)
     loss = TRPOLoss(actor, critic, max_kl=0.01)

@@ -117,6 +117,8 @@ def make_env(
     if cfg.id == OFFROAD_ID:
         try:
             base = OffRoadEnv(batch_size=[num_envs], device=device, seed=seed or 0, **kwargs)
+        except ConfigError:  # already names its key (a bad map file)
+            raise
         except (TypeError, ValueError) as err:
             raise ConfigError(f"env.kwargs: {err}") from None
         return TransformedEnv(base, Compose(RewardSum(), StepCounter()))

@@ -3,8 +3,10 @@
 TorchRL has no TRPO, so this one is written here, after modular_rl's ``TrpoUpdater`` (the
 implementation the thesis used, §4.2). It works for every policy distribution of the project: the
 KL divergence comes from ``torch.distributions.kl_divergence`` where it is registered (ScaledBeta,
-BoundedNormal, TruncatedNormal's Gaussian base) and from a sample estimate with the stored actions
-otherwise (TanhNormal), never from a Gaussian-only formula.
+BoundedNormal, TruncatedNormal's Gaussian base; for BetaMixture a deterministic upper bound, see
+:class:`~beta_rl.distributions.BetaMixture`) and from a sample estimate with the stored actions
+otherwise (TanhNormal), never from a Gaussian-only formula. π_old is rebuilt from however many
+parameter tensors the actor stores (two; three, logits, α and β, for the mixture).
 
 The natural-gradient step is a set of small functions: :func:`conjugate_gradient`,
 :func:`fisher_vector_product` (the Hessian-vector product of the mean KL, plus damping) and

@@ -12,13 +12,16 @@ batched equivalent that TorchRL's collectors support, as for SAC and A2C).
 The replay buffer (TorchRL ``ReplayBuffer`` over a ``LazyTensorStorage`` of segments) holds the
 behaviour policy's statistics and log-probs with each step, so importance ratios are computed
 from them. An off-policy update samples as many segments as the on-policy batch has. Checkpoints
-hold the model, the optimizer and the counters but not the replay buffer, which a resumed run
-refills before replaying again (``algo.replay_start_frames``).
+hold the model, the average policy network, the optimizer, the counters and the logger's state;
+they also hold the replay buffer while it is at most ``checkpoint.replay_mb`` megabytes (0: never), so a
+resumed run replays the same data; a larger buffer is left out (said once), and the resumed run
+refills it before replaying again (``algo.replay_start_frames``).
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +38,7 @@ from beta_rl.checkpoint import restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps
 from beta_rl.models import Networks
 from beta_rl.objectives.acer import ACERLoss
-from beta_rl.policies import action_bounds
+from beta_rl.policies import action_bounds, head_size
 from beta_rl.trainers.common import (
     Progress,
     actor_from_config,
@@ -72,6 +75,14 @@ class _Window:
         self.replay_updates += int(replay)
 
 
+def replay_bytes(buffer: ReplayBuffer) -> int:
+    """Bytes a checkpoint of ``buffer`` takes: its storage is allocated whole at the first write,
+    so this is the capacity times one segment's size (0 while empty)."""
+    if len(buffer) == 0:
+        return 0
+    return int(buffer.storage[0:1].bytes()) * buffer.storage.max_size
+
+
 def build(cfg: DictConfig, observation_spec, action_spec):
     """Actor, V and A networks: observation encoders (``model``) sharing one ``RunningNorm``, then
     tanh MLPs of ``algo.hidden``."""
@@ -79,7 +90,10 @@ def build(cfg: DictConfig, observation_spec, action_spec):
     nets = Networks(cfg.model, observation_spec)
     action_dim = action_spec.shape[-1]
     actor = actor_from_config(
-        cfg.dist, nets.trunk(2 * action_dim, hidden, out_scale=0.01), action_spec, nets.in_keys
+        cfg.dist,
+        nets.trunk(head_size(cfg.dist, action_dim), hidden, out_scale=0.01),
+        action_spec,
+        nets.in_keys,
     )
     value = ValueOperator(nets.trunk(1, hidden), in_keys=nets.in_keys)
     low, high = action_bounds(action_spec, cfg.dist.name)
@@ -108,8 +122,11 @@ def make_loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
     )
 
 
-def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
-    """Train ACER; returns the final evaluation return and the frame count.
+def train(
+    cfg: DictConfig, device: torch.device, logger, run_dir: Path, resume: dict | None = None
+) -> dict[str, float]:
+    """Train ACER (from the checkpoint ``resume``, loaded, if given); returns the final
+    evaluation return and the frame count.
 
     The learner runs with one intra-op thread (TorchRL's ``MultiSyncCollector`` already sets
     that when the workers fill the cores; this covers a one-worker run): a one-segment update
@@ -118,12 +135,14 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _train(cfg, device, logger, run_dir)
+        return _train(cfg, device, logger, run_dir, resume)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
+def _train(
+    cfg: DictConfig, device: torch.device, logger, run_dir: Path, resume: dict | None
+) -> dict[str, float]:
     algo = cfg.algo
     seed = int(cfg.seed)
     replay_ratio = float(cfg.replay_ratio)
@@ -153,11 +172,11 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
     )
     optimizers = {"optim": optim}
     frames, iteration, updates = 0, 0, 0
-    if cfg.get("resume"):
-        counters = restore_training(
-            cfg.resume, loss, optimizers, ("frames", "iteration", "updates")
-        )
+    if resume is not None:
+        counters = restore_training(resume, loss, optimizers, ("frames", "iteration", "updates"))
         frames, iteration, updates = (counters[k] for k in ("frames", "iteration", "updates"))
+        if resume.get("replay") is not None:
+            buffer.load_state_dict(resume["replay"])
     total = int(cfg.total_frames)
     iterations = max(0, math.ceil((total - frames) / frames_per_batch))
     last_eval = float("nan")
@@ -211,9 +230,24 @@ def _train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict
             "grad_norm_critic": critic_norm.item(),
         }
 
+    replay_limit = float(cfg.checkpoint.replay_mb) * 2**20
+    replay_note = []  # said once: the buffer outgrew checkpoint.replay_mb
+
     def checkpoint() -> None:
         counters = {"frames": frames, "iteration": iteration, "updates": updates}
-        save_training(ckpt_path, cfg, loss, optimizers, counters, keep=int(cfg.checkpoint.keep))
+        extra = {"logger": logger.state_dict(), "replay": None}
+        size = replay_bytes(buffer)
+        if 0 < size <= replay_limit:
+            extra["replay"] = buffer.state_dict()
+        elif size > replay_limit and replay_limit > 0 and not replay_note:
+            replay_note.append(size)
+            print(
+                f"beta-rl: the replay buffer ({size / 2**20:.0f} MB) exceeds "
+                f"checkpoint.replay_mb={cfg.checkpoint.replay_mb}: checkpoints from now on hold "
+                "no replay (a resumed run refills it)",
+                file=sys.stderr,
+            )
+        save_training(ckpt_path, cfg, loss, optimizers, counters, int(cfg.checkpoint.keep), extra)
 
     progress = Progress(total)
     progress.update(frames)

@@ -6,6 +6,11 @@ transitions gives one update: the mean of the per-transition 1-step TD actor-cri
 (one Adam step for the actor and one for the critic, each with its own learning rate). With
 ``num_envs=1`` this is the fully online actor-critic of §4.1; more copies average the same
 estimator over more states, which lowers its variance and amortizes the per-call overhead.
+
+Checkpoints (``<run_dir>/checkpoints/last.pt``, with the actor, the critic and their RBF
+features, the optimizer, the RNG states, the counters and the logger's state) are written at
+every evaluation and at the end: an update here is one environment step, far too short to
+checkpoint after each.
 """
 
 from __future__ import annotations
@@ -21,9 +26,11 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.modules import ValueOperator
 
+from beta_rl.checkpoint import restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps, observation_samples
 from beta_rl.models import RBFFeatures, linear_readout
 from beta_rl.objectives import ActorCriticLoss
+from beta_rl.policies import head_size
 from beta_rl.trainers.common import (
     Progress,
     actor_from_config,
@@ -50,7 +57,9 @@ def build(cfg: DictConfig, action_spec, obs_samples: torch.Tensor):
     action_dim = action_spec.shape[-1]
     actor = actor_from_config(
         cfg.dist,
-        nn.Sequential(features, linear_readout(features.out_features, 2 * action_dim)),
+        nn.Sequential(
+            features, linear_readout(features.out_features, head_size(cfg.dist, action_dim))
+        ),
         action_spec,
     )
     critic = ValueOperator(
@@ -60,8 +69,11 @@ def build(cfg: DictConfig, action_spec, obs_samples: torch.Tensor):
     return actor, critic
 
 
-def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
-    """Train the §4.1 actor-critic; returns the final evaluation return and the frame count."""
+def train(
+    cfg: DictConfig, device: torch.device, logger, run_dir: Path, resume: dict | None = None
+) -> dict[str, float]:
+    """Train the §4.1 actor-critic (from the checkpoint ``resume``, loaded, if given); returns
+    the final evaluation return and the frame count."""
     algo = cfg.algo
     num_envs = int(algo.num_envs)
     if cfg.eval.video:
@@ -80,7 +92,26 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
             {"params": critic.parameters(), "lr": float(algo.lr_critic)},
         ]
     )
-    iterations = math.ceil(int(cfg.total_frames) / num_envs)
+    optimizers = {"optim": optim}
+    frames, iteration = 0, 0
+    if resume is not None:
+        counters = restore_training(resume, loss_module, optimizers, ("frames", "iteration"))
+        frames, iteration = counters["frames"], counters["iteration"]
+    iterations = max(0, math.ceil((int(cfg.total_frames) - frames) / num_envs))
+    last_eval = float("nan")
+    if iterations == 0:
+        env.close()
+        eval_env.close()
+        return {"final_return": last_eval, "frames": frames}
+    ckpt_path = Path(run_dir) / "checkpoints" / "last.pt"
+
+    def checkpoint() -> None:
+        counters = {"frames": frames, "iteration": iteration}
+        extra = {"logger": logger.state_dict()}
+        save_training(
+            ckpt_path, cfg, loss_module, optimizers, counters, int(cfg.checkpoint.keep), extra
+        )
+
     collector = Collector(
         env,
         actor,
@@ -92,25 +123,28 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
         auto_register_policy_transforms=False,
     )
     horizon = max_episode_steps(cfg.env)
-    progress = Progress(iterations * num_envs)
+    progress = Progress(frames + iterations * num_envs)
+    progress.update(frames)
     log_every = max(1, int(cfg.log_interval_frames) // num_envs)
     eval_every = max(1, int(cfg.eval.interval_frames) // num_envs)
-    frames = 0
-    last_eval = evaluate(eval_env, actor, horizon)  # the untrained policy: the curves' start
-    logger.log({"eval/return": last_eval}, 0)
+    last = iteration + iterations
+    if frames == 0:
+        last_eval = evaluate(eval_env, actor, horizon)  # the untrained policy: the curves' start
+        logger.log({"eval/return": last_eval}, 0)
     finished: list = []
-    t0, frames0 = time.perf_counter(), 0
+    t0, frames0 = time.perf_counter(), frames
     try:
-        for it, batch in enumerate(collector, start=1):
+        for it, batch in enumerate(collector, start=iteration + 1):
+            iteration = it
             frames += batch.numel()
             loss_td = loss_module(batch)
             loss = loss_td["loss_objective"] + loss_td["loss_entropy"] + loss_td["loss_critic"]
             optim.zero_grad(set_to_none=True)
             loss.backward()
-            ensure_finite({"loss": loss.detach()}, iteration=it)
+            ensure_finite({"loss": loss.detach()}, iteration=it, checkpoint=ckpt_path)
             optim.step()
             finished.append(episode_metrics(batch))
-            if it % log_every == 0 or it == iterations:
+            if it % log_every == 0 or it == last:
                 now = time.perf_counter()
                 metrics = {
                     "train/frames": frames,
@@ -127,10 +161,11 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
                 t0, frames0 = now, frames
                 logger.log(metrics, frames)
                 progress.set_return(metrics.get("train/episode_return"))
-            if it % eval_every == 0 or it == iterations:
+            if it % eval_every == 0 or it == last:
                 last_eval = evaluate(eval_env, actor, horizon)
                 logger.log({"eval/return": last_eval}, frames)
                 progress.set_eval(last_eval)
+                checkpoint()
             progress.update(batch.numel())
     finally:  # also on an error, so that the bar does not print after its message
         progress.close()

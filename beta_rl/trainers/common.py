@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from beta_rl.envs import env_kwargs, make_env
 from beta_rl.errors import ConfigError, TrainingDiverged
-from beta_rl.policies import make_actor, param_keys
+from beta_rl.policies import DEFAULT_COMPONENTS, make_actor, param_keys
 
 __all__ = [
     "Progress",
@@ -78,6 +78,7 @@ def actor_from_config(
         clip=dist_cfg.get("clip", "env"),
         sigma=dist_cfg.get("sigma", "softplus"),
         in_keys=in_keys,
+        components=dist_cfg.get("components", DEFAULT_COMPONENTS),
     )
 
 
@@ -116,8 +117,17 @@ def diverged(what: str, iteration: int, checkpoint: Path | None = None) -> Train
 
 
 def num_workers(value: int | str) -> int:
-    """``algo.num_workers``: an integer, or ``auto`` for one collector process per CPU core."""
-    return max(1, os.cpu_count() or 1) if value == "auto" else int(value)
+    """``algo.num_workers``: an integer, or ``auto`` for one collector process per CPU core this
+    job may use: a SLURM job's ``cpus_per_task``, else the cores of this process's affinity
+    mask (not every core of a shared node)."""
+    if value != "auto":
+        return int(value)
+    slurm = os.environ.get("SLURM_CPUS_PER_TASK", "")
+    if slurm.isdigit() and int(slurm) > 0:
+        return int(slurm)
+    return max(
+        1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    )
 
 
 def make_collector(
@@ -162,7 +172,16 @@ def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:
 
 
 def policy_metrics(batch: TensorDictBase, dist: str) -> dict[str, float]:
-    """Batch means of the distribution parameters: α and β, or μ and σ."""
+    """Batch means of the distribution parameters: α and β, or μ and σ; for a Beta mixture α and
+    β over all components and ``policy/max_weight``, the mean weight of the heaviest component
+    (1/K: the components share the mass evenly; 1: one component has it all)."""
+    if dist == "beta_mixture":
+        logits, alpha, beta = (batch[k] for k in param_keys(dist))
+        return {
+            "policy/alpha": alpha.mean().item(),
+            "policy/beta": beta.mean().item(),
+            "policy/max_weight": logits.softmax(-1).amax(-1).mean().item(),
+        }
     k1, k2 = param_keys(dist)
     names = ("alpha", "beta") if dist == "beta" else ("mu", "sigma")
     return {

@@ -26,6 +26,7 @@ from beta_rl.checkpoint import restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps
 from beta_rl.models import Networks
 from beta_rl.objectives.trpo import TRPOLoss
+from beta_rl.policies import head_size
 from beta_rl.trainers.common import (
     Progress,
     actor_from_config,
@@ -50,14 +51,20 @@ def build(cfg: DictConfig, observation_spec, action_spec):
     nets = Networks(cfg.model, observation_spec)
     action_dim = action_spec.shape[-1]
     actor = actor_from_config(
-        cfg.dist, nets.trunk(2 * action_dim, hidden, out_scale=0.01), action_spec, nets.in_keys
+        cfg.dist,
+        nets.trunk(head_size(cfg.dist, action_dim), hidden, out_scale=0.01),
+        action_spec,
+        nets.in_keys,
     )
     critic = ValueOperator(nets.trunk(1, hidden), in_keys=nets.in_keys)
     return actor, critic, nets.norm
 
 
-def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[str, float]:
-    """Train TRPO; returns the final evaluation return and the frame count."""
+def train(
+    cfg: DictConfig, device: torch.device, logger, run_dir: Path, resume: dict | None = None
+) -> dict[str, float]:
+    """Train TRPO (from the checkpoint ``resume``, loaded, if given); returns the final
+    evaluation return and the frame count."""
     algo = cfg.algo
     seed = int(cfg.seed)
     workers, per_worker = num_workers(algo.num_workers), int(algo.envs_per_worker)
@@ -84,8 +91,8 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
     critic_optim = torch.optim.Adam(critic.parameters(), lr=float(algo.critic_lr))
     optimizers = {"critic_optim": critic_optim}
     frames, iteration = 0, 0
-    if cfg.get("resume"):
-        counters = restore_training(cfg.resume, loss, optimizers, ("frames", "iteration"))
+    if resume is not None:
+        counters = restore_training(resume, loss, optimizers, ("frames", "iteration"))
         frames, iteration = counters["frames"], counters["iteration"]
     total = int(cfg.total_frames)
     iterations = max(0, math.ceil((total - frames) / frames_per_batch))
@@ -120,6 +127,7 @@ def train(cfg: DictConfig, device: torch.device, logger, run_dir: Path) -> dict[
             optimizers,
             {"frames": frames, "iteration": iteration},
             keep=int(cfg.checkpoint.keep),
+            extra={"logger": logger.state_dict()},
         )
 
     progress = Progress(total)
