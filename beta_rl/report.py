@@ -1,12 +1,12 @@
 """Figures and tables from runs' ``metrics.csv`` files.
 
-``python -m beta_rl.report SWEEP_DIR`` groups the finished runs of a sweep by their overrides
+``beta-rl-report SWEEP_DIR`` groups the finished runs of a sweep by their overrides
 (seed aside), draws one panel per environment (or per value of ``--panel KEY``, e.g.
 ``replay_ratio``) with mean ± 1 std over seeds against frames, and writes ``report.png`` and
 ``report.md`` into SWEEP_DIR: per group the final return (mean ± std), its interquartile mean with a
 95% bootstrap interval, the frames to ``--threshold`` and the Beta/Gaussian ratio.
 
-``python -m beta_rl.report --rollouts OUT.png RUN_DIR...`` draws, for each run of the off-road
+``beta-rl-report --rollouts OUT.png RUN_DIR...`` draws, for each run of the off-road
 task, deterministic episodes of its last checkpoint's policy on the same procedural maps (one row
 per run): the terrain, the path driven and the vehicle at the end.
 """
@@ -263,7 +263,7 @@ def atv_rollouts(
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m beta_rl.report", description=__doc__)
+    parser = argparse.ArgumentParser(prog="beta-rl-report", description=__doc__)
     parser.add_argument(
         "sweep_dir", type=Path, nargs="+", help="a sweep (or, with --rollouts, runs)"
     )

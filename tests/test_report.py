@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 
 from beta_rl.loggers import read_metrics
@@ -30,8 +34,12 @@ def test_sweep_then_report_agrees_with_the_runs(tmp_path):
         "dist=beta": 2,
         "dist=gaussian": 2,
     }
-    png, md = report(sweep)
-    assert png.stat().st_size > 5000
+    # The installed command, as a user runs it; it prints the table and the files it wrote.
+    script = Path(sys.executable).with_name("beta-rl-report")
+    out = subprocess.run([str(script), str(sweep)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    png, md = (Path(p) for p in out.stdout.strip().splitlines()[-1][len("wrote ") :].split(" and "))
+    assert png.stat().st_size > 5000 and md.read_text() in out.stdout
     table = md.read_text()
     for label, dirs in groups["pendulum"].items():
         finals = np.array([read_metrics(d)["eval/return"][-1][1] for d in dirs])
