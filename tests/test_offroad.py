@@ -226,7 +226,11 @@ def test_starts_on_a_trail_heading_along_it():
     here = sample_points(sim._grid, sim.pos.view(-1, 1, 2), sim.size)[:, 0]
     ahead = sim.pos + 1.5 * torch.stack([sim.heading.cos(), sim.heading.sin()], -1)
     there = sample_points(sim._grid, ahead.view(-1, 1, 2), sim.size)[:, 0]
-    assert (here > 0.5).all() and here.mean() > 0.85  # a start cell's centre is >= 0.9
+    cell = (sim.pos / sim.terrain.cell_size).long()
+    start = sim.maps[torch.arange(64), cell[:, 1], cell[:, 0]]
+    assert (start >= 0.9).all()  # every start cell is among its map's best (trail: 1.0)
+    # Jittered within its cell, a start near a trail's edge reads some rough ground bilinearly.
+    assert here.mean() > 0.85
     assert (there > 0.7).float().mean() > 0.9
 
 

@@ -71,7 +71,10 @@ class OffRoadSim:
         map_bank: with procedural maps, draw each episode's map from a bank of this many maps
             (generated from the seed) under one of the square's 8 rotations and reflections;
             0 generates a fresh map at every reset. Generating a map costs about 0.1 ms, which
-            at B = 1024 with random actions (70 resets per step) would dominate the step.
+            at B = 1024 with random actions (70 resets per step) would dominate the step. The
+            bank is kept padded and in all 8 orientations (``map_bank`` × 8 × 42² floats, 58 MB
+            at 1024), with each map's start-cell distribution, so a reset copies whole rows
+            instead of gathering cells (1.0 ms → 0.02 ms for 74 resets here).
     """
 
     def __init__(
@@ -178,12 +181,19 @@ class OffRoadSim:
         self._start_cells = (inner.view(-1, 1) & inner.view(1, -1)).reshape(-1)  # [cells²]
         if not self._start_cells.any():
             raise ValueError(f"start_margin={start_margin} m leaves no cell to start from")
-        self.maps = (
-            self.fixed_map.expand(self.n, -1, -1).clone()
+        # Cell c of a map is cell _unsymmetries[s, c] of its symmetry s (the inverse permutation).
+        self._unsymmetries = self._symmetries.argsort(-1)
+        pgrid = torch.arange((cells + 2) ** 2, device=self.device).view(cells + 2, cells + 2)
+        self._padded_symmetries = torch.stack(  # the same 8 symmetries on the padded grid
+            [torch.rot90(g, r).reshape(-1) for g in (pgrid, pgrid.T) for r in range(4)]
+        )
+        maps = (
+            self.fixed_map.expand(self.n, -1, -1)
             if self.fixed_map is not None
             else torch.full((self.n, cells, cells), self.worst, device=self.device)
         )
-        self._grid = padded(self.maps, self.worst)  # what sample_points reads
+        self._grid = padded(maps, self.worst)  # what sample_points reads: [B, 1, cells+2, cells+2]
+        self._fixed_cdf = None if self.fixed_map is None else self._start_cdf(self.fixed_map[None])
         self.pos = z(self.n, 2, device=self.device)
         self.heading = z(self.n, device=self.device)
         self.hidden = z(self.n, 4, device=self.device)
@@ -200,22 +210,40 @@ class OffRoadSim:
     def action_high(self) -> torch.Tensor:
         return torch.tensor([self.max_steer, self.max_speed], device=self.device)
 
+    @property
+    def maps(self) -> torch.Tensor:
+        """Each vehicle's map, [B, cells, cells] (a view of the padded maps the sampling reads)."""
+        return self._grid[:, 0, 1:-1, 1:-1]
+
     def seed(self, seed: int) -> None:
         """Seed the maps, the starts and the process noise; a procedural map bank is drawn anew."""
         self.gen.manual_seed(int(seed))
         if self.fixed_map is None and self.map_bank > 0:
-            self._bank = procedural_maps(self.map_bank, self.gen, self.terrain).view(
-                self.map_bank, -1
-            )
+            maps = procedural_maps(self.map_bank, self.gen, self.terrain)
+            flat = padded(maps, self.worst).view(self.map_bank, -1)
+            side = self.terrain.cells + 2
+            # Row 8·m + s: map m under symmetry s, padded; the start draw's CDF per map m.
+            self._bank = flat[:, self._padded_symmetries].view(-1, 1, side, side)
+            self._bank_cdf = self._start_cdf(maps)
 
-    def _new_maps(self, k: int) -> torch.Tensor:
+    def _start_cdf(self, maps: torch.Tensor) -> torch.Tensor:
+        """[N, cells²]: the cumulative count of each map's start cells (its best cells at least
+        ``start_margin`` from the edges, within 5% of the value range of the best)."""
+        flat = maps.reshape(maps.shape[0], -1).masked_fill(~self._start_cells, -math.inf)
+        best = flat.amax(-1, keepdim=True)
+        tol = 0.05 * (self.terrain.trail_value - self.worst)
+        return (flat >= best - tol).float().cumsum(-1)
+
+    def _new_maps(self, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``k`` new maps: (padded [k, 1, cells+2, cells+2], start CDF [k, cells²] in the
+        maps' own cell order, symmetry [k] that maps that order to theirs, or ``None``)."""
         if self._bank is None:
-            return procedural_maps(k, self.gen, self.terrain)
-        pick = torch.randint(self.map_bank, (k, 1), generator=self.gen, device=self.device)
+            maps = procedural_maps(k, self.gen, self.terrain)
+            return padded(maps, self.worst), self._start_cdf(maps), None
+        pick = torch.randint(self.map_bank, (k,), generator=self.gen, device=self.device)
         sym = torch.randint(8, (k,), generator=self.gen, device=self.device)
-        cells = self.terrain.cells
-        flat = pick * cells * cells + self._symmetries[sym]  # one gather from the whole bank
-        return self._bank.view(-1)[flat].view(k, cells, cells)
+        grid = self._bank.index_select(0, pick * 8 + sym)
+        return grid, self._bank_cdf.index_select(0, pick), sym
 
     # -- reset -----------------------------------------------------------------------------------
     def reset(self, mask: torch.Tensor | None = None) -> None:
@@ -228,20 +256,18 @@ class OffRoadSim:
         if k == 0:
             return
         cells, cell = self.terrain.cells, self.terrain.cell_size
+        sym = None
         if self.fixed_map is None:
-            maps = self._new_maps(k)
-            grid_in = padded(maps, self.worst)
-            self.maps.index_copy_(0, idx, maps)
+            grid_in, cdf, sym = self._new_maps(k)
             self._grid.index_copy_(0, idx, grid_in)
         else:
-            maps, grid_in = self.maps[:k], self._grid[:k]  # every row holds the same map
+            grid_in = self._grid[:k]  # every row holds the same map
+            cdf = self._fixed_cdf.expand(k, -1)
         # Start: a uniform draw among the map's best cells at least start_margin from the edges.
-        flat = maps.reshape(k, -1).masked_fill(~self._start_cells, -math.inf)
-        best = flat.amax(-1, keepdim=True)
-        tol = 0.05 * (self.terrain.trail_value - self.worst)
-        cdf = (flat >= best - tol).float().cumsum(-1)
         u = torch.rand(k, 1, generator=self.gen, device=self.device) * cdf[:, -1:]
         cell_idx = torch.searchsorted(cdf, u, right=True).squeeze(-1).clamp(max=cdf.shape[-1] - 1)
+        if sym is not None:  # the cell of the bank's map → the same cell of its symmetry
+            cell_idx = self._unsymmetries[sym, cell_idx]
         jitter = (torch.rand(k, 2, generator=self.gen, device=self.device) - 0.5) * cell
         pos = (torch.stack([cell_idx % cells, cell_idx // cells], -1) + 0.5) * cell + jitter
         # Heading: the direction whose next 3 m is the most traversable (random among ties).
