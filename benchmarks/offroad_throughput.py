@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import time
 
 import gymnasium as gym
@@ -21,8 +22,10 @@ import torch
 from beta_rl.envs.offroad import GYM_ID, OffRoadEnv
 
 
-def batched_rate(batch: int, seconds: float, device: str) -> tuple[float, float]:
-    """(vehicle-steps/s, episodes ended per step) of ``OffRoadEnv`` over about ``seconds``."""
+def batched_rate(batch: int, seconds: float, device: str) -> tuple[float, float, float]:
+    """(best, median vehicle-steps/s, episodes ended per step) of ``OffRoadEnv`` over about
+    ``seconds``, in trials of 30 steps: on a shared machine the best trial shows what the code
+    can do, the median what a run gets."""
     env = OffRoadEnv(batch_size=[batch], device=device, seed=0)
     td = env.reset()
     gen = torch.Generator(device=device).manual_seed(0)
@@ -30,16 +33,18 @@ def batched_rate(batch: int, seconds: float, device: str) -> tuple[float, float]
     for _ in range(5):  # warm-up
         td["action"] = low + (high - low) * torch.rand(low.shape, generator=gen, device=device)
         _, td = env.step_and_maybe_reset(td)
-    steps, ended, start = 0, 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        td["action"] = low + (high - low) * torch.rand(low.shape, generator=gen, device=device)
-        out, td = env.step_and_maybe_reset(td)
-        ended += int(out["next", "done"].sum())
-        steps += 1
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    elapsed = time.perf_counter() - start
-    return steps * batch / elapsed, ended / steps
+    steps, ended, trials, start = 0, 0, [], time.perf_counter()
+    while time.perf_counter() - start < seconds or len(trials) < 3:
+        t0 = time.perf_counter()
+        for _ in range(30):
+            td["action"] = low + (high - low) * torch.rand(low.shape, generator=gen, device=device)
+            out, td = env.step_and_maybe_reset(td)
+            ended += int(out["next", "done"].sum())
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        trials.append(30 * batch / (time.perf_counter() - t0))
+        steps += 30
+    return max(trials), statistics.median(trials), ended / steps
 
 
 def gym_rate(seconds: float) -> float:
@@ -80,10 +85,10 @@ def main() -> None:
     one = gym_rate(args.seconds)
     print(f"gymnasium {GYM_ID}, one vehicle at a time: {one:,.0f} steps/s")
     for b in args.batch:
-        rate, ended = batched_rate(b, args.seconds, args.device)
+        best, median, ended = batched_rate(b, args.seconds, args.device)
         print(
-            f"OffRoadEnv B={b:>5}: {rate:>10,.0f} vehicle-steps/s  ({rate / one:5.1f}× gymnasium; "
-            f"{ended:.1f} episodes reset per step)"
+            f"OffRoadEnv B={b:>5}: best {best:>10,.0f}, median {median:>10,.0f} vehicle-steps/s "
+            f"({median / one:5.1f}× gymnasium; {ended:.1f} episodes reset per step)"
         )
     steal1, total1 = cpu_times()
     if total1 > total0:
