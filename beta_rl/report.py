@@ -4,7 +4,8 @@
 (seed aside), draws one panel per environment (or per value of ``--panel KEY``, e.g.
 ``replay_ratio``) with mean ± 1 std over seeds against frames, and writes ``report.png`` and
 ``report.md`` into SWEEP_DIR: per group the final return (mean ± std), its interquartile mean with a
-95% bootstrap interval, the frames to ``--threshold`` and the Beta/Gaussian ratio.
+95% bootstrap interval, the frames to ``--threshold``, and the Beta/Gaussian ratio (where both
+final means are positive) and difference.
 
 ``beta-rl-report --rollouts OUT.png RUN_DIR...`` draws, for each run of the off-road
 task, deterministic episodes of its last checkpoint's policy on the same procedural maps (one row
@@ -182,10 +183,12 @@ def report(
         for label, finals in finals_by_label.items():
             other = label.replace("dist=beta", "dist=gaussian")
             if "dist=beta" in label and other in finals_by_label:
-                g = finals_by_label[other].mean()
-                ratio = f"{finals.mean() / g:.2f}" if g != 0 else "—"
+                b, g = finals.mean(), finals_by_label[other].mean()
+                # A ratio reads "Beta better" only above 1 when both returns are positive.
+                ratio = f"{b / g:.2f}" if b > 0 and g > 0 else "—"
                 ratios.append(
-                    f"| {env} | {label.replace('dist=beta', '').strip() or '—'} | {ratio} |"
+                    f"| {env} | {label.replace('dist=beta', '').strip() or '—'} | {ratio} "
+                    f"| {b - g:+.1f} |"
                 )
         ax.set_title(env)
         ax.set_xlabel("environment frames")
@@ -193,7 +196,11 @@ def report(
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     if ratios:
-        lines += ["", f"| {panel} | group | Beta / Gaussian (final means) |", "| --- | --- | --- |"]
+        lines += [
+            "",
+            f"| {panel} | group | Beta / Gaussian (final means; both > 0) | Beta − Gaussian |",
+            "| --- | --- | --- | --- |",
+        ]
         lines += ratios
     fig.tight_layout()
     png, md = sweep_dir / "report.png", sweep_dir / "report.md"

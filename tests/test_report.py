@@ -44,12 +44,13 @@ def test_sweep_then_report_agrees_with_the_runs(tmp_path):
     for label, dirs in groups["pendulum"].items():
         finals = np.array([read_metrics(d)["eval/return"][-1][1] for d in dirs])
         assert f"| pendulum | {label} | 2 | {finals.mean():.1f} ± {finals.std():.1f} |" in table
-    # The Beta/Gaussian ratio of final means, and the threshold column.
+    # Beta against Gaussian (final means), and the threshold column.
     beta, gauss = (
         np.mean([read_metrics(d)["eval/return"][-1][1] for d in groups["pendulum"][k]])
         for k in ("dist=beta", "dist=gaussian")
     )
-    assert f"| pendulum | — | {beta / gauss:.2f} |" in table
+    # Pendulum's returns are negative: a ratio would read backwards, so only the difference.
+    assert f"| pendulum | — | — | {beta - gauss:+.1f} |" in table
     _, md = report(sweep, threshold=-1e9)
     assert "frames to -1e+09" in md.read_text() and "| 0 |" in md.read_text()
 
