@@ -19,3 +19,27 @@ def test_readme_python_example_runs():
     td = namespace["td"]
     low, high = namespace["env"].action_spec.space.low, namespace["env"].action_spec.space.high
     assert ((td["action"] >= low) & (td["action"] <= high)).all()
+
+
+def test_readme_commands_compose_and_validate():
+    """Every single-run `beta-rl ...` line of the README's shell blocks is a valid config."""
+    import shlex
+
+    from beta_rl.train import validate
+    from tests.conftest import compose_config
+
+    blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), flags=re.S)
+    commands = [
+        shlex.split(line.split("#")[0])[1:]
+        for block in blocks
+        for line in block.splitlines()
+        if line.startswith("beta-rl ") and not line.rstrip().endswith("\\")
+    ]
+    single = [
+        args
+        for args in commands
+        if args and not any(a.startswith(("-", "resume=", "hydra")) for a in args)
+    ]
+    assert len(single) >= 10
+    for args in single:
+        validate(compose_config(*args))
