@@ -69,7 +69,7 @@ class RunLogger:
         self._start = time.time()
         path = self.run_dir / CSV_NAME
         if resume_frames is not None and path.exists():
-            _truncate_metrics(path, resume_frames)
+            _truncate_rows(path, resume_frames, header=True)
         new = not path.exists()
         self._file = open(path, "a", newline="")  # noqa: SIM115 (kept open for the run)
         self._csv = csv.writer(self._file)
@@ -230,11 +230,6 @@ def run_tags(config: DictConfig | None, extra=None) -> list[str]:
         if OmegaConf.select(config, "algo.name") == "acer":
             tags.append(f"replay_ratio={config.replay_ratio}")
     return tags + [str(t) for t in (extra or [])]
-
-
-def _truncate_metrics(path: Path, frames: int) -> None:
-    """Keep the rows of ``metrics.csv`` logged at or before ``frames``."""
-    _truncate_rows(path, frames, header=True)
 
 
 def _truncate_rows(path: Path, frames: int, header: bool) -> None:

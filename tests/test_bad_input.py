@@ -152,6 +152,14 @@ def _expected(expected: str | None, paths: dict[str, str]) -> str:
     return expected.format(**paths)
 
 
+def _assert_one_line_error(code: int, out: str, err: str, expected: str) -> None:
+    """Exit code 2, exactly one line on stderr naming the value and what is allowed, no traceback."""
+    assert code == 2, err[-2000:]
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert lines == [f"beta-rl: error: {expected}"], err[-2000:]
+    assert "Traceback" not in out + err
+
+
 def _run_dir(args: list[str], run: Path) -> list[str]:
     # Pointed at the finished run's directory (a sweep has its own): nothing of it may change.
     return [] if args[0] == "-m" else [f"hydra.run.dir={run}"]
@@ -178,10 +186,7 @@ def test_bad_input_gets_one_line_exit_code_2_and_loses_nothing(
     with pytest.raises(SystemExit) as exit_:
         cli.main()
     out = capsys.readouterr()
-    assert exit_.value.code == 2, out.err[-2000:]
-    lines = [line for line in out.err.splitlines() if line.strip()]
-    assert lines == [f"beta-rl: error: {expected}"], out.err[-2000:]
-    assert "Traceback" not in out.out + out.err
+    _assert_one_line_error(exit_.value.code, out.out, out.err, expected)
     assert _digest(run) == before
 
 
@@ -199,10 +204,8 @@ def test_the_installed_command_reports_bad_input_the_same_way(finished_run, args
     before = _digest(run)
     args = [a.format(**paths) for a in args]
     result = run_cli(*args, *_run_dir(args, run), cwd=finished_run["root"], timeout=120)
-    assert result.returncode == 2, result.stderr[-2000:]
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert lines == [f"beta-rl: error: {_expected(expected, paths)}"], result.stderr[-2000:]
-    assert "Traceback" not in result.stdout + result.stderr
+    expected = _expected(expected, paths)
+    _assert_one_line_error(result.returncode, result.stdout, result.stderr, expected)
     assert _digest(run) == before
 
 
