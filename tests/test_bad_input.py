@@ -61,7 +61,7 @@ BAD_INPUT = [
         "dist-does-not-fit-the-actions",
         ["env.id=CartPole-v1"],
         "dist=beta needs a bounded continuous action space; this environment's action spec is "
-        "OneHot; allowed: environments with Box actions of finite bounds",
+        "Categorical; allowed: environments with Box actions of finite bounds",
     ),
     (
         "missing-resume-path",

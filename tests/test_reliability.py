@@ -301,8 +301,9 @@ def test_a_resumed_logger_continues_where_its_checkpoint_left_off(tmp_path, back
         events.Reload()
         assert [(e.step, e.value) for e in events.Scalars("loss")] == expected
     if backend == "wandb":
+        # offline-run-<date>_<time>-<id>, with "-1" appended when both started in one second
         runs = list((tmp_path / "wandb").glob("offline-run-*"))
-        assert len(runs) == 2 and len({r.name.rsplit("-", 1)[1] for r in runs}) == 1
+        assert len(runs) == 2 and len({r.name.split("-")[3] for r in runs}) == 1
 
 
 LOGGER_SETTINGS = {

@@ -1,17 +1,18 @@
 """Environment factories.
 
-Every task is a batch of ``num_envs`` copies in one process: a gymnasium ``SyncVectorEnv``
-(autoreset in the same step) wrapped by TorchRL's ``GymWrapper``. Batching amortizes the per-call
-overhead of the policy over many environments; the final observation of an episode stays in
-``("next", "observation")`` so that a time-limit truncation can be bootstrapped.
+Every task is a batch of ``num_envs`` copies in one process. A gymnasium task is a
+:class:`~beta_rl.envs.gym_batch.GymBatchEnv`: the copies stepped one after the other, with
+TorchRL's per-copy resets, so the final observation of an episode stays in
+``("next", "observation")`` and a time-limit truncation can be bootstrapped. Batching amortizes
+the per-call overhead of the policy over many environments.
 
 The off-road task (``id: beta_rl/OffRoad-v0``, ``env=atv``) is a batched TorchRL environment of
 its own, :class:`~beta_rl.envs.offroad.OffRoadEnv`: ``num_envs`` vehicles simulated as tensors in
 one process (it clips actions and rejects NaN itself), with ``RewardSum`` and ``StepCounter``.
 
-Transforms of the gymnasium tasks, in order: :class:`ClipAction` (the environment receives the action clipped to the
-action spec: how §3.2's approach 1 is realised for every task, including MuJoCo), TorchRL's
-``DoubleToFloat`` (MuJoCo observations are float64), ``RewardSum`` (``episode_reward``) and ``StepCounter`` (``step_count``).
+Transforms of the gymnasium tasks, in order: :class:`ClipAction` (the environment receives the
+action clipped to the action spec: how §3.2's approach 1 is realised for every task, including
+MuJoCo), ``RewardSum`` (``episode_reward``) and ``StepCounter`` (``step_count``).
 """
 
 from __future__ import annotations
@@ -25,15 +26,14 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.data import Bounded, TensorSpec
 from torchrl.envs import (
     Compose,
-    DoubleToFloat,
     EnvBase,
-    GymWrapper,
     RewardSum,
     StepCounter,
     Transform,
     TransformedEnv,
 )
 
+from beta_rl.envs.gym_batch import GymBatchEnv
 from beta_rl.envs.offroad import GYM_ID as OFFROAD_ID
 from beta_rl.envs.offroad import OffRoadEnv
 from beta_rl.errors import ConfigError
@@ -44,6 +44,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 __all__ = [
     "ClipAction",
+    "GymBatchEnv",
     "OffRoadEnv",
     "env_kwargs",
     "make_env",
@@ -128,21 +129,15 @@ def make_env(
         raise ConfigError(
             f"env.id={cfg.id}: not a registered gymnasium environment ({err})"
         ) from None
-    vec = gym.vector.SyncVectorEnv(
-        [partial(_gym_factory, cfg.id, kwargs) for _ in range(num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    base = GymBatchEnv(
+        [partial(_gym_factory, cfg.id, kwargs) for _ in range(num_envs)], cfg.id, device=device
     )
-    base = GymWrapper(vec, device=device)
     spec = base.action_spec
     transforms: list[Transform] = []
     if isinstance(spec, Bounded):
         low, high = (b.reshape(-1, spec.shape[-1])[0] for b in (spec.space.low, spec.space.high))
         transforms.append(ClipAction(low, high))
-    transforms += [DoubleToFloat(), RewardSum(), StepCounter()]
-    # GymWrapper already returns a TransformedEnv for a vector env: extend it rather than nest.
-    env = base if isinstance(base, TransformedEnv) else TransformedEnv(base)
-    for t in transforms:
-        env.append_transform(t)
+    env = TransformedEnv(base, Compose(*transforms, RewardSum(), StepCounter()))
     if seed is not None:
         env.set_seed(seed)
     return env

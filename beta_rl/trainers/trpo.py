@@ -2,8 +2,8 @@
 critic fit → observation statistics → push weights → log / evaluate / checkpoint.
 
 Collection runs ``algo.num_workers`` processes (TorchRL's ``MultiSyncCollector``), each stepping
-``algo.envs_per_worker`` copies of the task in one gymnasium ``SyncVectorEnv``, so that the
-per-call cost of the policy is shared by many environments (1 worker: a plain ``Collector`` in
+``algo.envs_per_worker`` copies of the task as one batched environment, so that the per-call
+cost of the policy is shared by many environments (1 worker: a plain ``Collector`` in
 the main process). The learner runs in the main process.
 
 The value function is a 64-64 tanh MLP fitted to the GAE value targets with Adam minibatch epochs

@@ -1,7 +1,7 @@
 # TRPO (Schulman et al. 2015) as the thesis ran it (§4.2, on-policy), with modular_rl's settings.
 name: trpo
 num_workers: auto       # collector processes (auto: one per CPU core)
-envs_per_worker: 16     # copies of the task per worker, stepped as one vector env
+envs_per_worker: ${oc.select:env.trpo_envs_per_worker,16}  # copies of the task per worker, stepped as one batched env (per task)
 frames_per_batch: ${oc.select:env.trpo_frames_per_batch,5000}  # per-task (modular_rl battery)
 max_kl: 0.01            # trust region δ on the mean KL (modular_rl)
 cg_iters: 10            # conjugate-gradient iterations (modular_rl)
