@@ -10,8 +10,11 @@ the imports, the workers' start, both evaluations and the exit), over the traini
 summary line's seconds: after the imports, the workers' start and evaluations included; the
 counterpart of sb3-contrib's figure), and over the training iterations alone.
 
-    python benchmarks/trpo_throughput.py --env inverted_double_pendulum --frames 60000
-    python benchmarks/trpo_throughput.py --env humanoid --frames 100000
+    python benchmarks/trpo_throughput.py --env inverted_double_pendulum
+    python benchmarks/trpo_throughput.py --env humanoid
+
+300,000 frames by default: a training job's fixed costs (starting the workers, the first and the
+last evaluation) weigh on a short run and are shared by the frames of a real one (1M).
 
 Needs the ``bench`` extra (``pip install -e ".[bench]"``).
 """
@@ -117,12 +120,14 @@ def beta_rl_rate(env: str, frames: int, dist: str, workers: str) -> tuple[float,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", choices=sorted(ENVS), default="inverted_double_pendulum")
-    parser.add_argument("--frames", type=int, default=None, help="default: 4 batches")
+    parser.add_argument(
+        "--frames", type=int, default=None, help="default: 300,000, at least 4 batches"
+    )
     parser.add_argument("--dist", default="gaussian")
     parser.add_argument("--workers", default="auto")
     args = parser.parse_args()
     env_id, fpb = ENVS[args.env]
-    frames = args.frames or 4 * fpb
+    frames = args.frames or max(300_000, 4 * fpb)
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
     )
