@@ -1,4 +1,5 @@
-"""Slow learning tests: the §4.1 actor-critic must improve on its untrained policy."""
+"""Slow learning tests: the §4.1 actor-critic must improve on its untrained policy; TRPO must
+solve InvertedPendulum."""
 
 from __future__ import annotations
 
@@ -28,3 +29,21 @@ def test_beta_actor_critic_improves_pendulum(tmp_path):
         final.append(np.mean([v for _, v in evals[-2:]]))  # the last two evaluations
     gain = np.mean(final) - np.mean(start)
     assert gain > MARGIN, f"untrained {np.mean(start):.0f}, trained {np.mean(final):.0f}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dist", ["beta", "gaussian"])
+def test_trpo_solves_inverted_pendulum(tmp_path, dist):
+    """Issue 3's check: TRPO with either policy balances the pole for the whole 1000-step
+    episode within 250,000 frames (both got there by 60,000–80,000 frames on 3 seeds)."""
+    cfg = compose_config(
+        "algo=trpo",
+        "env=inverted_pendulum",
+        f"dist={dist}",
+        "total_frames=250000",
+        "logger=none",
+        "eval.interval_frames=25000",
+    )
+    train(cfg, tmp_path)
+    evals = read_metrics(tmp_path)["eval/return"]
+    assert evals[-1][1] == pytest.approx(1000.0), evals

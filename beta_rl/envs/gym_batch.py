@@ -126,7 +126,9 @@ class GymBatchEnv(EnvBase):
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions = tensordict.get("action").cpu().numpy().astype(self._action_dtype, copy=False)
+        actions = (
+            tensordict.get("action").detach().cpu().numpy().astype(self._action_dtype, copy=False)
+        )
         n = len(self.envs)
         obs = np.empty((n, *self._obs_shape), dtype=np.float32)
         reward = np.empty((n, 1), dtype=np.float32)

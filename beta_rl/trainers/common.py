@@ -16,6 +16,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from beta_rl.envs import env_kwargs, make_env
@@ -159,7 +160,13 @@ def make_collector(
     )
     if workers == 1:
         return Collector(factories[0](), policy, auto_register_policy_transforms=False, **common)
-    return MultiSyncCollector(factories, policy, cat_results="stack", **common)
+    # The workers read the learner's weights in place (no copy per update): safe here, since a
+    # synchronous collector's workers are idle while the learner updates. TorchRL 0.15 warns
+    # unless this is said explicitly (its default becomes a private copy per worker in 0.16).
+    sync = SharedMemWeightSyncScheme(atomic=False)
+    return MultiSyncCollector(
+        factories, policy, cat_results="stack", weight_sync_schemes={"policy": sync}, **common
+    )
 
 
 def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:
