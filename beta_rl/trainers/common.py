@@ -142,7 +142,7 @@ def make_collector(
     seed: int,
 ):
     """Collect with ``workers`` processes (TorchRL's ``MultiSyncCollector``), each stepping
-    ``envs_per_worker`` copies of the task as one vector env, so that the per-call cost of the
+    ``envs_per_worker`` copies of the task as one batched env, so that the per-call cost of the
     policy is shared by many environments; 1 worker: a plain ``Collector`` in this process.
 
     Batches come as ``[workers, envs_per_worker, time]`` (``[envs_per_worker, time]`` for one

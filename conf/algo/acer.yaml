@@ -2,7 +2,7 @@
 # off-policy). The replay ratio is the top-level `replay_ratio` (beta-rl algo=acer replay_ratio=4).
 name: acer
 num_workers: auto          # collector processes (auto: one per CPU core; the paper: 4 CPU workers)
-envs_per_worker: 8         # copies of the task per worker, stepped as one vector env
+envs_per_worker: 8         # copies of the task per worker, stepped as one batched env
 segment_length: 50         # steps per stored trajectory segment (Wang et al.: k = 50 on MuJoCo)
 segments_per_update: 1     # segments in each gradient update (the paper: one per worker update)
 buffer_frames: 100000      # replay capacity, in frames (stored as segments)
