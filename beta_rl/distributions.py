@@ -14,15 +14,31 @@ All have event dimension 1: ``log_prob`` and ``entropy`` sum over the action dim
 action dimensions are assumed independent; in the mixture, within each component). TorchRL has no
 scaled Beta or Beta mixture (``torch.distributions.MixtureSameFamily`` has neither bounds, a KL
 nor an entropy), and its Gaussians do not implement §3.2's approach 2, so these are written here.
+
+Also here, for every policy distribution of the project: the KL divergence of TorchRL's
+``TruncatedNormal`` (exact, in closed form; TorchRL registers none) and :func:`policy_entropy`,
+the one entropy that TRPO's and ACER's bonus use (analytic, else a reparameterized estimate).
 """
 
 from __future__ import annotations
 
+import contextlib
+import math
+from collections.abc import Iterator
+
 import torch
 from torch import distributions as D
 from torch.distributions import constraints
+from torchrl.modules import TruncatedNormal
 
-__all__ = ["BetaMixture", "BoundedNormal", "ScaledBeta", "CLIP_MODES"]
+__all__ = [
+    "CLIP_MODES",
+    "BetaMixture",
+    "BoundedNormal",
+    "ScaledBeta",
+    "analytic_entropy",
+    "policy_entropy",
+]
 
 #: The two clipping approaches of §3.2 (see :class:`BoundedNormal`).
 CLIP_MODES = ("env", "action")
@@ -153,16 +169,29 @@ class ScaledBeta(D.Distribution):
         """log π(a) summed over action dimensions, with the −log(high − low) Jacobian.
 
         Actions at (or, by rounding, just beyond) the bounds are clamped into the open unit interval,
-        so the result is finite for every action in ``[low, high]``.
+        so the result is finite for every action in ``[low, high]``. Computed in float64 and
+        returned in the inputs' dtype: log f = (α − 1)·log x + (β − 1)·log(1 − x) − log B(α, β) is
+        a sum of terms of size ~α·log α that cancel to a few units, so float32 lost 1e-2 at
+        α = β = 1e4 and 1 at 1e6 (issue 17).
         """
         if self._validate_args:
             self._validate_sample(value)
-        log_f = self.base.log_prob(self._to_unit(value))
-        return (log_f - torch.log(self.scale)).sum(-1)
+        dtype = torch.promote_types(value.dtype, self.concentration1.dtype)
+        eps = torch.finfo(value.dtype).eps  # the input's: the same clamp as in its own dtype
+        low, scale = self.low.to(torch.float64), self.scale.to(torch.float64)
+        unit = ((value.to(torch.float64) - low) / scale).clamp(eps, 1.0 - eps)
+        a, b = self.concentration1.to(torch.float64), self.concentration0.to(torch.float64)
+        log_f = D.Beta(a, b, validate_args=False).log_prob(unit)
+        return (log_f - torch.log(scale)).sum(-1).to(dtype)
 
     def entropy(self) -> torch.Tensor:
-        """Differential entropy: the Beta's entropy plus log(high − low), summed over dimensions."""
-        return (self.base.entropy() + torch.log(self.scale)).sum(-1)
+        """Differential entropy: the Beta's entropy plus log(high − low), summed over dimensions.
+
+        Computed in float64 for the reason given in :meth:`log_prob` (the log-Beta and digamma
+        terms cancel); returned in the concentrations' dtype."""
+        a, b = self.concentration1.to(torch.float64), self.concentration0.to(torch.float64)
+        h = D.Beta(a, b, validate_args=False).entropy() + torch.log(self.scale.to(torch.float64))
+        return h.sum(-1).to(self.concentration1.dtype)
 
 
 class BoundedNormal(D.Distribution):
@@ -456,3 +485,160 @@ def _kl_beta_mixture(p: BetaMixture, q: BetaMixture) -> torch.Tensor:
     wp = log_wp.exp()
     components = D.kl_divergence(p.component_distribution, q.component_distribution)  # [..., K]
     return (wp * (log_wp - log_wq)).sum(-1) + (wp * components).sum(-1)
+
+
+# -- TorchRL's TruncatedNormal: the KL divergence -----------------------------------------------
+_LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+_SQRT_2 = math.sqrt(2.0)
+_SQRT_HALF_PI = math.sqrt(math.pi / 2)
+
+
+def _standard_truncated_moments(
+    a: torch.Tensor, b: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """log Z, E[t] and E[t²] of the standard normal t truncated to [a, b] (a < b), where
+    Z = Φ(b) − Φ(a), E[t] = (φ(a) − φ(b))/Z and E[t²] = 1 + (a·φ(a) − b·φ(b))/Z.
+
+    Accurate wherever the interval lies. It is first reflected, (a, b) → (−b, −a), so that the
+    mass is on the upper side (lo ≤ hi, hi > 0, hi ≥ |lo|); then
+
+    * around 0 (lo ≤ 0): Z = (erf(hi/√2) − erf(lo/√2))/2, whose two terms have opposite signs;
+    * in the tail (lo > 0): Z/φ(lo) = R(lo) − R(hi)·φ(hi)/φ(lo), with Mills' ratio
+      R(x) = Φ(−x)/φ(x) = √(π/2)·erfcx(x/√2) and φ(hi)/φ(lo) = exp(−(hi − lo)(hi + lo)/2), so
+      that no exp(−lo²/2) is formed and divided again: done naively, its exponent's rounding
+      (lo²·ε) became the ratios' relative error, and the KL's, e.g. KL = −92 with lo = 3.6e4.
+
+    Each branch of ``torch.where`` gets inputs it is finite at, so that the dropped one has a
+    finite gradient too."""
+    flip = a + b < 0
+    lo, hi = torch.where(flip, -b, a), torch.where(flip, -a, b)
+    tail = lo > 0
+    one = torch.ones_like(lo)
+    lo_t, hi_t = torch.where(tail, lo, one), torch.where(tail, hi, 2 * one)
+    lo_c, hi_c = torch.where(tail, -one, lo), torch.where(tail, one, hi)
+    # The tail: R(lo) − e·R(hi) > 0 with e = φ(hi)/φ(lo).
+    mills = lambda x: _SQRT_HALF_PI * torch.special.erfcx(x / _SQRT_2)  # noqa: E731
+    e = torch.exp(-0.5 * (hi_t - lo_t) * (hi_t + lo_t))
+    scaled_z = mills(lo_t) - e * mills(hi_t)  # Z/φ(lo)
+    log_z_tail = -0.5 * lo_t**2 - _LOG_SQRT_2PI + torch.log(scaled_z)
+    ra_tail = 1.0 / scaled_z  # φ(lo)/Z
+    rb_tail = e * ra_tail  # φ(hi)/Z
+    # Around 0.
+    z_centre = 0.5 * (torch.erf(hi_c / _SQRT_2) - torch.erf(lo_c / _SQRT_2))
+    log_z_centre = torch.log(z_centre)
+    ra_centre = torch.exp(-0.5 * lo_c**2 - _LOG_SQRT_2PI) / z_centre
+    rb_centre = torch.exp(-0.5 * hi_c**2 - _LOG_SQRT_2PI) / z_centre
+    log_z = torch.where(tail, log_z_tail, log_z_centre)
+    ra = torch.where(tail, ra_tail, ra_centre)
+    rb = torch.where(tail, rb_tail, rb_centre)
+    mean = ra - rb
+    second = 1.0 + lo * ra - hi * rb
+    return log_z, torch.where(flip, -mean, mean), second
+
+
+@D.register_kl(TruncatedNormal, TruncatedNormal)
+def _kl_truncated_normal(p: TruncatedNormal, q: TruncatedNormal) -> torch.Tensor:
+    """KL(p‖q) for two TorchRL ``TruncatedNormal`` on the same bounds, in closed form, summed
+    over action dimensions.
+
+    log q(x) is quadratic in x on [low, high], so the KL needs only p's first two moments and the
+    two normalizers Z = Φ(β) − Φ(α) (α, β the standardized bounds): with t = (x − μ_p)/σ_p,
+    E_p[t] = (φ(α_p) − φ(β_p))/Z_p and E_p[t²] = 1 + (α_p φ(α_p) − β_p φ(β_p))/Z_p,
+
+        KL = log(σ_q/σ_p) + log Z_q − log Z_p + ½·E_p[t²]·(σ_p²/σ_q² − 1)
+             + (2 σ_p E_p[t]·(μ_p − μ_q) + (μ_p − μ_q)²) / (2 σ_q²),
+
+    exactly 0 for p = q. This is the divergence of the truncated normal itself (TorchRL's
+    ``log_prob`` clamps Φ to [1e-6, 1 − 1e-6], so its normalizer is off by up to 2e-6, which
+    matters only where little of the Gaussian's mass lies inside the bounds). Computed in float64 by :func:`_standard_truncated_moments` (mass far in one
+    tail included) and returned in the inputs' dtype; twice differentiable in both sides'
+    parameters, so TRPO's Fisher-vector product is the Fisher matrix (positive semi-definite)
+    and ACER's k = ∇φ KL is exact. TorchRL registers no KL for it: without this one TRPO fell
+    back to a sample estimate whose Hessian was indefinite on small batches, and ACER to a
+    one-sample k (issue 17)."""
+    if p.low.shape != q.low.shape or not (
+        torch.equal(p.low, q.low) and torch.equal(p.high, q.high)
+    ):
+        raise ValueError("KL between TruncatedNormal distributions needs the same low and high")
+    base_p, base_q = p.base_dist, q.base_dist
+    dtype = torch.promote_types(base_p.loc.dtype, base_q.loc.dtype)
+    wide = torch.float64
+    # base_dist's loc and scale are what log_prob uses (after tanh_loc, scale ≥ 1e-6).
+    mu_p, sigma_p = base_p.loc.to(wide), base_p.scale.to(wide)
+    mu_q, sigma_q = base_q.loc.to(wide), base_q.scale.to(wide)
+    low, high = p.low.to(wide), p.high.to(wide)
+    alpha_p, beta_p = (low - mu_p) / sigma_p, (high - mu_p) / sigma_p
+    alpha_q, beta_q = (low - mu_q) / sigma_q, (high - mu_q) / sigma_q
+    log_z_p, mean_t, mean_t2 = _standard_truncated_moments(alpha_p, beta_p)
+    log_z_q, _, _ = _standard_truncated_moments(alpha_q, beta_q)
+    gap = mu_p - mu_q
+    ratio = sigma_p / sigma_q
+    kl = (
+        torch.log(sigma_q / sigma_p)
+        + (log_z_q - log_z_p)
+        + 0.5 * mean_t2 * (ratio**2 - 1.0)
+        + (2.0 * sigma_p * mean_t * gap + gap**2) / (2.0 * sigma_q**2)
+    )
+    return kl.sum(-1).to(dtype)
+
+
+# -- the entropy bonus --------------------------------------------------------------------------
+def analytic_entropy(dist: D.Distribution) -> torch.Tensor | None:
+    """``dist.entropy()``, or ``None`` where the distribution has none (``NotImplementedError``,
+    e.g. TorchRL's ``TanhNormal``)."""
+    try:
+        return dist.entropy()
+    except NotImplementedError:
+        return None
+
+
+@contextlib.contextmanager
+def _seeded(seed: int | None) -> Iterator[None]:
+    """Draw from torch's generators seeded with ``seed`` (``None``: as they are), leaving their
+    state as it was afterwards."""
+    if seed is None:
+        yield
+        return
+    cuda = list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
+    with torch.random.fork_rng(devices=cuda):
+        torch.manual_seed(seed)
+        yield
+
+
+def policy_entropy(dist: D.Distribution, *, seed: int | None = None) -> torch.Tensor:
+    """H[π(·|s)] per state, for the entropy bonus of TRPO and ACER (thesis §4, c_H = 0.001).
+
+    The analytic entropy where the distribution has one (:class:`ScaledBeta`,
+    :class:`BoundedNormal`, TorchRL's ``TruncatedNormal``; :class:`BetaMixture`'s lower bound).
+    Else the one-sample reparameterized estimate −log π(x), x = ``rsample()``: unbiased, and, the
+    sample moving with the parameters, so is its gradient: E[−∇_θ log π_θ(x_θ)] = ∇_θ H. (−log π
+    of a *fixed* sample, such as a stored action, has the right value but a gradient of zero in
+    expectation, E_π[∇ log π] = 0, which made the bonus do nothing for ``tanh_normal``.) TorchRL's
+    ``TanhNormal`` scores its own pre-tanh sample (``rsample_and_log_prob``) rather than invert a
+    saturated tanh.
+
+    Args:
+        dist: the policy at the current parameters.
+        seed: draw the estimate's noise with this seed (torch's global generators are left as they
+            were): calls with the same seed see the same noise, so the estimate is one smooth
+            function of the parameters, as TRPO's line search needs when it compares surrogates.
+            Unused where the entropy is analytic.
+
+    Raises:
+        NotImplementedError: for a distribution with neither an entropy nor ``rsample``.
+    """
+    entropy = analytic_entropy(dist)
+    if entropy is not None:
+        return entropy
+    if not dist.has_rsample:
+        raise NotImplementedError(
+            f"{type(dist).__name__} has neither an analytic entropy nor rsample: the entropy "
+            "bonus needs one of them"
+        )
+    with _seeded(seed):
+        sample_and_score = getattr(dist, "rsample_and_log_prob", None)
+        if sample_and_score is not None:
+            _, log_prob = sample_and_score()
+        else:
+            log_prob = dist.log_prob(dist.rsample())
+    return -log_prob

@@ -30,6 +30,8 @@ from tensordict.utils import NestedKey
 from torch import distributions as D
 from torchrl.objectives import LossModule
 
+from beta_rl.distributions import policy_entropy
+
 __all__ = [
     "ACERLoss",
     "retrace_targets",
@@ -74,23 +76,27 @@ def retrace_targets(
     # Written as the linear recurrence Q_t = a_t + b_t·Q_{t+1} (b_t = 0 where the recursion is
     # cut) and solved in closed form, Q_t = Σ_{s≥t} (Π_{t≤j<s} b_j)·a_s, with T×T products
     # instead of a Python loop over time: segments are short and the loop dominated an update.
+    # What the recursion does not read is masked out (torch.where) rather than multiplied by 0,
+    # since 0·∞ = NaN: a terminated step's bootstrap, Q̃_{t+1} behind a zero trace, and every
+    # a_s beyond a cut or a zero trace (else one non-finite value anywhere in a segment would
+    # turn every earlier step into NaN, even across an episode's end).
     steps = rewards.shape[-1]
     cut = done.clone()
     cut[..., -1] = True  # the segment's end bootstraps like a truncation
-    bootstrap = next_values * (~terminated).to(next_values.dtype)
+    bootstrap = torch.where(terminated, torch.zeros_like(next_values), next_values)
     zero = torch.zeros_like(rewards[..., :1])
     shift = lambda x: torch.cat([x[..., 1:], zero], -1)  # noqa: E731  x_{t+1}
-    keep = (~cut).to(rewards.dtype)
-    a = rewards + gamma * torch.where(
-        cut, bootstrap, shift(values) - shift(traces) * shift(q_values)
-    )
-    b = gamma * keep * shift(traces)
+    next_traces = shift(traces)
+    correction = torch.where(next_traces == 0, zero, next_traces * shift(q_values))
+    a = rewards + gamma * torch.where(cut, bootstrap, shift(values) - correction)
+    b = gamma * torch.where(cut, zero, next_traces)
     # C[t, s] = Π_{j=t..s} b_j for s ≥ t (the factors with j < t replaced by 1).
     upper = torch.ones(steps, steps, dtype=torch.bool, device=b.device).triu()
     factors = torch.where(upper, b.unsqueeze(-2), torch.ones_like(b).unsqueeze(-2))
     prods = factors.cumprod(-1)
     weights = torch.cat([torch.ones_like(prods[..., :1]), prods[..., :-1]], -1) * upper
-    return (weights * a.unsqueeze(-2)).sum(-1)
+    terms = weights * a.unsqueeze(-2)
+    return torch.where(weights == 0, torch.zeros_like(terms), terms).sum(-1)
 
 
 def trust_region_projection(g: torch.Tensor, k: torch.Tensor, delta: float) -> torch.Tensor:
@@ -125,14 +131,6 @@ def _kl(p: D.Distribution, q: D.Distribution) -> torch.Tensor:
     except NotImplementedError:
         x = p.sample()
         return p.log_prob(x) - q.log_prob(x)
-
-
-def _entropy(dist: D.Distribution) -> torch.Tensor:
-    """Analytic entropy, else −log π(a) at a reparameterized sample (pathwise gradient)."""
-    try:
-        return dist.entropy()
-    except NotImplementedError:
-        return -dist.log_prob(dist.rsample())
 
 
 class ACERLoss(LossModule):
@@ -370,7 +368,7 @@ class ACERLoss(LossModule):
             weight, correction = truncated_importance_weights(rho, rho_prime, self.truncation)
 
         # g: the gradient of the policy objective with respect to φ, per sample.
-        entropy = _entropy(dist)
+        entropy = policy_entropy(dist)
         objective = (
             weight * log_pi * (q_opc - v)
             + correction * (q_prime - v) * log_pi_prime

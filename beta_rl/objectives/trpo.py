@@ -3,10 +3,12 @@
 TorchRL has no TRPO, so this one is written here, after modular_rl's ``TrpoUpdater`` (the
 implementation the thesis used, §4.2). It works for every policy distribution of the project: the
 KL divergence comes from ``torch.distributions.kl_divergence`` where it is registered (ScaledBeta,
-BoundedNormal, TruncatedNormal's Gaussian base; for BetaMixture a deterministic upper bound, see
-:class:`~beta_rl.distributions.BetaMixture`) and from a sample estimate with the stored actions
-otherwise (TanhNormal), never from a Gaussian-only formula. π_old is rebuilt from however many
-parameter tensors the actor stores (two; three, logits, α and β, for the mixture).
+BoundedNormal, TorchRL's TruncatedNormal, all in :mod:`beta_rl.distributions`; for BetaMixture a
+deterministic upper bound, see :class:`~beta_rl.distributions.BetaMixture`) and from a sample
+estimate with the stored actions otherwise (TanhNormal), never from a Gaussian-only formula. The
+entropy bonus is :func:`~beta_rl.distributions.policy_entropy`'s (analytic, else a reparameterized
+estimate). π_old is rebuilt from however many parameter tensors the actor stores (two; three,
+logits, α and β, for the mixture).
 
 The natural-gradient step is a set of small functions: :func:`conjugate_gradient`,
 :func:`fisher_vector_product` (the Hessian-vector product of the mean KL, plus damping) and
@@ -27,6 +29,8 @@ from torch.nn.utils import parameters_to_vector, vector_to_parameters
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, distance_loss
 from torchrl.objectives.value import GAE, TD0Estimator
+
+from beta_rl.distributions import analytic_entropy, policy_entropy
 
 __all__ = ["TRPOLoss", "conjugate_gradient", "fisher_vector_product", "line_search"]
 
@@ -282,8 +286,11 @@ class TRPOLoss(LossModule):
         return tensordict
 
     # -- losses ----------------------------------------------------------------------------------
-    def _surrogate(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, D.Distribution]:
-        """E[π_θ/π_old · Â] + c_H·H[π_θ], to be maximized."""
+    def _surrogate(
+        self, tensordict: TensorDictBase, seed: int | None = None
+    ) -> tuple[torch.Tensor, D.Distribution]:
+        """E[π_θ/π_old · Â] + c_H·H[π_θ], to be maximized; ``seed`` fixes the noise of the entropy
+        estimate where the entropy is not analytic (see :func:`policy_entropy`)."""
         dist = self._dist(tensordict)
         log_ratio = (
             dist.log_prob(tensordict[self.tensor_keys.action])
@@ -292,7 +299,7 @@ class TRPOLoss(LossModule):
         adv = tensordict[self.tensor_keys.advantage].squeeze(-1)
         surrogate = (log_ratio.exp() * adv).mean()
         if self.entropy_coeff:
-            surrogate = surrogate + self.entropy_coeff * _entropy(dist, tensordict, self).mean()
+            surrogate = surrogate + self.entropy_coeff * policy_entropy(dist, seed=seed).mean()
         return surrogate, dist
 
     def _old_dist(self, tensordict: TensorDictBase) -> D.Distribution:
@@ -312,7 +319,7 @@ class TRPOLoss(LossModule):
         surrogate, dist = self._surrogate(tensordict)
         with torch.no_grad():
             kl = mean_kl(self._old_dist(tensordict), dist, tensordict[self.tensor_keys.action])
-            entropy = _entropy(dist, tensordict, self).mean()
+            entropy = policy_entropy(dist).mean()
         return TensorDict(
             {
                 "loss_objective": -surrogate,
@@ -334,9 +341,15 @@ class TRPOLoss(LossModule):
         with torch.no_grad():
             fixed = self._dist(tensordict)  # π at θ_old, detached
         old_stored = self._old_dist(tensordict)
-        entropy = _entropy(fixed, tensordict, self).mean().item()
+        # Without an analytic entropy the bonus is a sampled estimate: its noise is drawn once
+        # for the step (common random numbers), so that the gradient and every line-search
+        # candidate see one and the same smooth surrogate.
+        seed = None
+        if analytic_entropy(fixed) is None:
+            seed = int(torch.randint(2**31 - 1, ()).item())
+        entropy = policy_entropy(fixed, seed=seed).mean().item()
 
-        surrogate, _ = self._surrogate(tensordict)
+        surrogate, _ = self._surrogate(tensordict, seed)
         grads = torch.autograd.grad(surrogate, params)
         g = torch.cat([gr.reshape(-1) for gr in grads])
         if not torch.isfinite(g).all():
@@ -358,7 +371,7 @@ class TRPOLoss(LossModule):
         @torch.no_grad()
         def evaluate(candidate: torch.Tensor) -> tuple[float, float]:
             vector_to_parameters(candidate, params)
-            new_surrogate, new_dist = self._surrogate(tensordict)
+            new_surrogate, new_dist = self._surrogate(tensordict, seed)
             return new_surrogate.item() - base, mean_kl(fixed, new_dist, actions).item()
 
         new_theta, steps, accepted, improvement = line_search(
@@ -374,11 +387,3 @@ class TRPOLoss(LossModule):
             vector_to_parameters(new_theta, params)
             kl = mean_kl(old_stored, self._dist(tensordict), actions).item()
         return PolicyStepInfo(kl, improvement, expected_improve, steps, accepted, residual, entropy)
-
-
-def _entropy(dist: D.Distribution, tensordict: TensorDictBase, loss: TRPOLoss) -> torch.Tensor:
-    """Analytic entropy where the distribution has one, else −log π of the stored actions."""
-    try:
-        return dist.entropy()
-    except NotImplementedError:
-        return -dist.log_prob(tensordict[loss.tensor_keys.action])

@@ -36,7 +36,7 @@ from torchrl.objectives import SoftUpdate
 
 from beta_rl.checkpoint import restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps
-from beta_rl.models import Networks
+from beta_rl.models import Networks, RunningNorm
 from beta_rl.objectives.acer import ACERLoss
 from beta_rl.policies import action_bounds, head_size
 from beta_rl.trainers.common import (
@@ -52,7 +52,7 @@ from beta_rl.trainers.common import (
     record_video,
 )
 
-__all__ = ["build", "make_loss", "train"]
+__all__ = ["build", "make_loss", "train", "update_observation_statistics"]
 
 
 @dataclass
@@ -103,6 +103,16 @@ def build(cfg: DictConfig, observation_spec, action_spec):
         out_keys=["advantage"],
     )
     return actor, value, advantage, nets.norm
+
+
+def update_observation_statistics(
+    norm: RunningNorm, loss: ACERLoss, observation: torch.Tensor
+) -> None:
+    """Merge a batch into the running observation statistics and give the average policy network
+    the new ones at once: it keeps its own copy, and a stale one would make the next batch's first
+    update compute k = ∇φ KL(π_avg‖π) against another policy (issue 17)."""
+    norm.update(observation)
+    loss.sync_average_buffers()
 
 
 def make_loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
@@ -271,7 +281,7 @@ def _train(
                     for _ in range(int(torch.poisson(torch.tensor(replay_ratio)).item())):
                         window.add(update(buffer.sample()), replay=True)
             updates += window.updates - before
-            norm.update(data["observation"])
+            update_observation_statistics(norm, loss, data["observation"])
             collector.update_policy_weights_()
             now = time.perf_counter()
             ep = episode_metrics(batch)
