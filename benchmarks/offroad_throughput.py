@@ -47,18 +47,34 @@ def batched_rate(batch: int, seconds: float, device: str) -> tuple[float, float,
     return max(trials), statistics.median(trials), ended / steps
 
 
-def gym_rate(seconds: float) -> float:
-    """Steps/s of the one-vehicle gymnasium env with random actions."""
+def gym_rate(seconds: float, warmup: float = 1.0) -> float:
+    """Steps/s of the one-vehicle gymnasium env with random actions, after ``warmup`` seconds
+    of the same (the map bank is built as the first resets draw from it)."""
     env = gym.make(GYM_ID)
     env.reset(seed=0)
     env.action_space.seed(0)
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated or truncated:
-            env.reset()
-        steps += 1
+    for timed in (False, True):
+        steps, start = 0, time.perf_counter()
+        while time.perf_counter() - start < (seconds if timed else warmup):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated or truncated:
+                env.reset()
+            steps += 1
     return steps / (time.perf_counter() - start)
+
+
+def make_reset_times(seed: int = 0) -> tuple[float, float]:
+    """Seconds of ``gymnasium.make`` + ``reset(seed=seed)`` for a first and a second instance
+    (a process's first instance pays for the maps it draws; later ones of the same seed share
+    them)."""
+    times = []
+    envs = []
+    for _ in range(2):
+        start = time.perf_counter()
+        envs.append(gym.make(GYM_ID))
+        envs[-1].reset(seed=seed)
+        times.append(time.perf_counter() - start)
+    return times[0], times[1]
 
 
 def cpu_times() -> tuple[float, float]:
@@ -82,6 +98,11 @@ def main() -> None:
         f"{torch.get_num_threads()} threads · device {args.device}"
     )
     steal0, total0 = cpu_times()
+    first, second = make_reset_times(seed=12345)
+    print(
+        f"gymnasium.make({GYM_ID!r}) + reset(seed): first instance {1e3 * first:,.0f} ms, "
+        f"second {1e3 * second:,.0f} ms"
+    )
     one = gym_rate(args.seconds)
     print(f"gymnasium {GYM_ID}, one vehicle at a time: {one:,.0f} steps/s")
     for b in args.batch:

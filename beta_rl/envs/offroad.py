@@ -3,10 +3,14 @@
 Each vehicle drives on its own 20 m × 20 m traversability map (a 40 × 40 grid of 0.5 m cells).
 An action is (steering angle in rad, forward-speed command in m/s), bounded by [−30°, +30°] and
 [6, 40] km/h and held for 0.2 s (5 Hz). Within that control period, 8 sub-steps of 0.025 s:
-bicycle kinematics turn the steering into a yaw-rate command, the identified linear model of a real
-ATV (:mod:`beta_rl.envs.vehicle`) turns the commands into body velocities, and a unicycle model
-integrates the pose. Actions outside the bounds are clipped to the physical limits (so a policy's
-stored action may lie outside them, §3.2's approach 1); a NaN action raises ``ValueError``.
+bicycle kinematics turn the steering into a yaw-rate command with the vehicle's *measured* forward
+speed (so a vehicle at rest does not turn), the identified linear model of a real ATV
+(:mod:`beta_rl.envs.vehicle`) turns the commands into body velocities, and a unicycle model
+integrates the pose. As in the published simulator (``gym_offroad_nav``), the process noise is
+multiplicative, N(1, ``process_noise``) drawn per sub-step on each map-frame velocity component
+(ẋ, ẏ) that moves the vehicle; the yaw rate and the model's state are not perturbed. Actions
+outside the bounds are clipped to the physical limits (so a policy's stored action may lie outside
+them, §3.2's approach 1); a NaN action or one of the wrong shape raises a one-line ``ValueError``.
 
 Observation:
 
@@ -18,8 +22,10 @@ Observation:
 
 Reward, per sub-step: the distance travelled × the traversability at the sub-step's midpoint
 (bilinear), minus ``low_speed_penalty · exp(−low_speed_decay · speed)`` and
-``accel_penalty · |Δv_forward| / dt``. Leaving the map terminates the episode and costs
-``exit_penalty``; ``max_episode_steps`` commands (100: 20 s) truncate it.
+``accel_penalty · |Δv| / dt``, v the velocity vector in the map frame (so turning costs too,
+through the centripetal part: v·ω on a steady circle), as in the published simulator. Leaving
+the map terminates the episode and costs ``exit_penalty``; ``max_episode_steps`` commands (100:
+20 s) truncate it.
 
 :class:`OffRoadEnv` is the batched TorchRL environment (``batch_size=[B]``, any device, per-vehicle
 resets); :class:`OffRoadGymEnv` is the one-vehicle gymnasium version, registered as
@@ -30,6 +36,8 @@ imports it first). Both run the same :class:`OffRoadSim`.
 from __future__ import annotations
 
 import math
+import os
+import weakref
 from collections.abc import Mapping
 from dataclasses import fields
 from typing import Any
@@ -44,17 +52,131 @@ from torchrl.envs import EnvBase
 from beta_rl.envs.terrain import (
     TerrainConfig,
     load_map,
+    map_parameters,
     padded,
     procedural_maps,
+    render_maps,
     sample_grid,
     sample_points,
 )
 from beta_rl.envs.vehicle import VehicleModel
+from beta_rl.errors import ConfigError
 
-__all__ = ["GYM_ID", "OffRoadEnv", "OffRoadGymEnv", "OffRoadSim", "render_frame"]
+__all__ = ["GYM_ID", "MapBank", "OffRoadEnv", "OffRoadGymEnv", "OffRoadSim", "render_frame"]
 
 GYM_ID = "beta_rl/OffRoad-v0"
 _KMH = 1 / 3.6
+
+
+def _padded_symmetries(cells: int, device: torch.device) -> torch.Tensor:
+    """[8, (cells+2)²]: flat-index permutations of the 8 symmetries of a padded square grid."""
+    grid = torch.arange((cells + 2) ** 2, device=device).view(cells + 2, cells + 2)
+    return torch.stack([torch.rot90(g, r).reshape(-1) for g in (grid, grid.T) for r in range(4)])
+
+
+def _start_cells(terrain: TerrainConfig, margin: float, device: torch.device) -> torch.Tensor:
+    """[cells²]: the cells whose centre is at least ``margin`` from the map's edges."""
+    centres = (torch.arange(terrain.cells, device=device) + 0.5) * terrain.cell_size
+    inner = (centres >= margin) & (centres <= terrain.size - margin)
+    return (inner.view(-1, 1) & inner.view(1, -1)).reshape(-1)
+
+
+def _start_cdf(
+    maps: torch.Tensor, start_cells: torch.Tensor, terrain: TerrainConfig
+) -> torch.Tensor:
+    """[N, cells²]: the cumulative count of each map's start cells (its best cells among
+    ``start_cells``, within 5% of the value range of the best)."""
+    flat = maps.reshape(maps.shape[0], -1).masked_fill(~start_cells, -math.inf)
+    best = flat.amax(-1, keepdim=True)
+    tol = 0.05 * (terrain.trail_value - terrain.obstacle_value)
+    return (flat >= best - tol).float().cumsum(-1)
+
+
+#: The banks alive in this process, by (seed, size, terrain, start margin, device): a bank lives
+#: while a simulation holds it, so simulations with the same seed and parameters share one.
+_BANKS: weakref.WeakValueDictionary[tuple, MapBank] = weakref.WeakValueDictionary()
+
+
+class MapBank:
+    """A bank of ``size`` procedural maps drawn from a seed, padded and in the square's 8
+    orientations (row 8·m + s: map m under symmetry s), with each map's start-cell CDF.
+
+    Shared through :meth:`get` by every simulation with the same (seed, size, terrain, start
+    margin, device), and read-only to them. Built lazily, ``CHUNK`` maps at a time, when a reset
+    first draws from them; chunk c comes from its own generator seeded by (seed, c), so the bank
+    does not depend on the order its chunks were drawn in. A build renders the chunks a reset
+    needs, topped up with unbuilt ones to double the bank (1, 2, 4, ... chunks), in one call. A
+    one-vehicle environment's first reset builds 64 maps, not 1,024 (0.4–1.3 s and 58 MB on 2
+    CPU cores); a batch of 1,024 vehicles builds them all at its first reset.
+    """
+
+    CHUNK = 64
+
+    def __init__(
+        self,
+        seed: int,
+        size: int,
+        terrain: TerrainConfig,
+        start_margin: float,
+        device: torch.device,
+    ) -> None:
+        self.seed, self.size, self.terrain, self.device = int(seed), int(size), terrain, device
+        self._symmetries = _padded_symmetries(terrain.cells, device)
+        self._start_cells = _start_cells(terrain, start_margin, device)
+        self.built = torch.zeros(-(-self.size // self.CHUNK), dtype=torch.bool)  # per chunk
+        self.grid: torch.Tensor | None = None  # [8·size, 1, cells+2, cells+2], at the first draw
+        self.cdf: torch.Tensor | None = None  # [size, cells²]
+
+    @classmethod
+    def get(
+        cls,
+        seed: int,
+        size: int,
+        terrain: TerrainConfig,
+        start_margin: float,
+        device: torch.device,
+    ) -> MapBank:
+        """The bank of these parameters alive in this process, or a new (empty) one."""
+        key = (int(seed), int(size), terrain, float(start_margin), str(device))
+        bank = _BANKS.get(key)
+        if bank is None:
+            bank = cls(seed, size, terrain, start_margin, device)
+            _BANKS[key] = bank
+        return bank
+
+    def ensure(self, pick: torch.Tensor) -> None:
+        """Build the chunks that hold the maps ``pick`` (a device sync until all are built)."""
+        if bool(self.built.all()):
+            return
+        cells, side = self.terrain.cells, self.terrain.cells + 2
+        if self.grid is None:
+            self.grid = torch.empty(8 * self.size, 1, side, side, device=self.device)
+            self.cdf = torch.empty(self.size, cells * cells, device=self.device)
+        chunks = [c for c in torch.unique(pick // self.CHUNK).tolist() if not self.built[c]]
+        if not chunks:
+            return
+        # At least as many as are built already (the next unbuilt ones): the bank is complete
+        # after about log2(size / CHUNK) builds, each paying the render's fixed cost once.
+        spare = [c for c in (~self.built).nonzero().flatten().tolist() if c not in chunks]
+        chunks += spare[: max(0, int(self.built.sum()) - len(chunks))]
+        # Each chunk's draws from its own generator, then all of them rendered in one call.
+        draws, rows = [], []
+        for c in chunks:
+            lo, hi = c * self.CHUNK, min((c + 1) * self.CHUNK, self.size)
+            state = np.random.SeedSequence([self.seed % 2**64, c]).generate_state(1, np.uint64)
+            gen = torch.Generator(device=self.device).manual_seed(int(state[0]) >> 1)
+            draws.append(map_parameters(hi - lo, gen, self.terrain))
+            rows.append(torch.arange(lo, hi, device=self.device))
+        params = {k: torch.cat([d[k] for d in draws]) for k in draws[0]}
+        maps = render_maps(params, self.terrain)
+        idx = torch.cat(rows)
+        flat = padded(maps, self.terrain.obstacle_value).view(len(idx), -1)
+        oriented = flat[:, self._symmetries].view(-1, 1, side, side)  # row 8·i + s
+        self.grid.index_copy_(
+            0, (idx.unsqueeze(-1) * 8 + torch.arange(8, device=self.device)).reshape(-1), oriented
+        )
+        self.cdf.index_copy_(0, idx, _start_cdf(maps, self._start_cells, self.terrain))
+        self.built[chunks] = True
 
 
 class OffRoadSim:
@@ -74,7 +196,10 @@ class OffRoadSim:
             at B = 1024 with random actions (70 resets per step) would dominate the step. The
             bank is kept padded and in all 8 orientations (``map_bank`` × 8 × 42² floats, 58 MB
             at 1024), with each map's start-cell distribution, so a reset copies whole rows
-            instead of gathering cells (1.0 ms → 0.02 ms for 74 resets here).
+            instead of gathering cells (1.0 ms → 0.02 ms for 74 resets here). The bank is
+            a :class:`MapBank`, shared with every simulation of the same seed and parameters in
+            the process and built lazily, so neither a new environment nor a seeded reset
+            rebuilds it.
     """
 
     def __init__(
@@ -137,13 +262,12 @@ class OffRoadSim:
             float(low_speed_decay),
         )
         self.accel_penalty, self.exit_penalty = float(accel_penalty), float(exit_penalty)
-        self.start_margin = float(start_margin)
         self.size = self.terrain.size
         self.worst = self.terrain.obstacle_value
         self.gen = torch.Generator(device=self.device)
         self.map_bank = int(map_bank)
-        self._bank: torch.Tensor | None = None
-        self.fixed_map = None if map is None else load_map(str(map), self.terrain).to(self.device)
+        self.start_margin = float(start_margin)
+        self._bank: MapBank | None = None
         # The local map's sample points in the vehicle frame: forward f (rows, top = farthest),
         # left l (columns, left = positive), at the centres of 0.5 m pixels.
         res = self.terrain.cell_size
@@ -176,24 +300,16 @@ class OffRoadSim:
         grid = torch.arange(cells * cells, device=self.device).view(cells, cells)
         perms = [torch.rot90(g, r) for g in (grid, grid.T) for r in range(4)]
         self._symmetries = torch.stack([p.reshape(-1) for p in perms])  # [8, cells²]
-        centres = (torch.arange(cells, device=self.device) + 0.5) * self.terrain.cell_size
-        inner = (centres >= start_margin) & (centres <= self.terrain.size - start_margin)
-        self._start_cells = (inner.view(-1, 1) & inner.view(1, -1)).reshape(-1)  # [cells²]
+        self._start_cells = _start_cells(self.terrain, start_margin, self.device)  # [cells²]
         if not self._start_cells.any():
             raise ValueError(f"start_margin={start_margin} m leaves no cell to start from")
         # Cell c of a map is cell _unsymmetries[s, c] of its symmetry s (the inverse permutation).
         self._unsymmetries = self._symmetries.argsort(-1)
-        pgrid = torch.arange((cells + 2) ** 2, device=self.device).view(cells + 2, cells + 2)
-        self._padded_symmetries = torch.stack(  # the same 8 symmetries on the padded grid
-            [torch.rot90(g, r).reshape(-1) for g in (pgrid, pgrid.T) for r in range(4)]
-        )
-        maps = (
-            self.fixed_map.expand(self.n, -1, -1)
-            if self.fixed_map is not None
-            else torch.full((self.n, cells, cells), self.worst, device=self.device)
-        )
-        self._grid = padded(maps, self.worst)  # what sample_points reads: [B, 1, cells+2, cells+2]
-        self._fixed_cdf = None if self.fixed_map is None else self._start_cdf(self.fixed_map[None])
+        # What sample_points reads: [B, 1, cells+2, cells+2], each vehicle's map, padded.
+        self._grid = torch.full((self.n, 1, cells + 2, cells + 2), self.worst, device=self.device)
+        self.set_map(map)
+        if self.fixed_map is not None:
+            self._grid[:] = self._fixed_padded
         self.pos = z(self.n, 2, device=self.device)
         self.heading = z(self.n, device=self.device)
         self.hidden = z(self.n, 4, device=self.device)
@@ -216,34 +332,43 @@ class OffRoadSim:
         return self._grid[:, 0, 1:-1, 1:-1]
 
     def seed(self, seed: int) -> None:
-        """Seed the maps, the starts and the process noise; a procedural map bank is drawn anew."""
+        """Seed the map draws, the starts and the process noise; the procedural map bank is the
+        seed's :class:`MapBank` (shared, and built only as far as it is drawn from)."""
         self.gen.manual_seed(int(seed))
-        if self.fixed_map is None and self.map_bank > 0:
-            maps = procedural_maps(self.map_bank, self.gen, self.terrain)
-            flat = padded(maps, self.worst).view(self.map_bank, -1)
-            side = self.terrain.cells + 2
-            # Row 8·m + s: map m under symmetry s, padded; the start draw's CDF per map m.
-            self._bank = flat[:, self._padded_symmetries].view(-1, 1, side, side)
-            self._bank_cdf = self._start_cdf(maps)
+        if self.map_bank > 0:
+            self._bank = MapBank.get(
+                seed, self.map_bank, self.terrain, self.start_margin, self.device
+            )
 
-    def _start_cdf(self, maps: torch.Tensor) -> torch.Tensor:
-        """[N, cells²]: the cumulative count of each map's start cells (its best cells at least
-        ``start_margin`` from the edges, within 5% of the value range of the best)."""
-        flat = maps.reshape(maps.shape[0], -1).masked_fill(~self._start_cells, -math.inf)
-        best = flat.amax(-1, keepdim=True)
-        tol = 0.05 * (self.terrain.trail_value - self.worst)
-        return (flat >= best - tol).float().cumsum(-1)
+    def set_map(
+        self,
+        map: str | os.PathLike | None,  # noqa: A002 (the config key)
+        label: str = "env.kwargs.map",
+    ) -> None:
+        """From each vehicle's next reset on, drive on a fixed map (a bundled name or a ``.npy`` /
+        ``.png`` path, :func:`~beta_rl.envs.terrain.load_map`) or, with ``None``, on procedural
+        maps. ``label`` names the setting in a :class:`~beta_rl.errors.ConfigError`."""
+        if map is None:
+            self.fixed_map = None
+            return
+        fixed = load_map(os.fspath(map), self.terrain, label=label).to(self.device)
+        self.fixed_map = fixed
+        self._fixed_padded = padded(fixed[None], self.worst)  # [1, 1, cells+2, cells+2]
+        self._fixed_cdf = _start_cdf(fixed[None], self._start_cells, self.terrain)
 
     def _new_maps(self, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """``k`` new maps: (padded [k, 1, cells+2, cells+2], start CDF [k, cells²] in the
         maps' own cell order, symmetry [k] that maps that order to theirs, or ``None``)."""
+        if self.fixed_map is not None:
+            return self._fixed_padded.expand(k, -1, -1, -1), self._fixed_cdf.expand(k, -1), None
         if self._bank is None:
             maps = procedural_maps(k, self.gen, self.terrain)
-            return padded(maps, self.worst), self._start_cdf(maps), None
+            return padded(maps, self.worst), _start_cdf(maps, self._start_cells, self.terrain), None
         pick = torch.randint(self.map_bank, (k,), generator=self.gen, device=self.device)
         sym = torch.randint(8, (k,), generator=self.gen, device=self.device)
-        grid = self._bank.index_select(0, pick * 8 + sym)
-        return grid, self._bank_cdf.index_select(0, pick), sym
+        self._bank.ensure(pick)
+        grid = self._bank.grid.index_select(0, pick * 8 + sym)
+        return grid, self._bank.cdf.index_select(0, pick), sym
 
     # -- reset -----------------------------------------------------------------------------------
     def reset(self, mask: torch.Tensor | None = None) -> None:
@@ -256,16 +381,15 @@ class OffRoadSim:
         if k == 0:
             return
         cells, cell = self.terrain.cells, self.terrain.cell_size
-        sym = None
-        if self.fixed_map is None:
-            grid_in, cdf, sym = self._new_maps(k)
-            self._grid.index_copy_(0, idx, grid_in)
-        else:
-            grid_in = self._grid[:k]  # every row holds the same map
-            cdf = self._fixed_cdf.expand(k, -1)
+        grid_in, cdf, sym = self._new_maps(k)
+        self._grid.index_copy_(0, idx, grid_in)
         # Start: a uniform draw among the map's best cells at least start_margin from the edges.
         u = torch.rand(k, 1, generator=self.gen, device=self.device) * cdf[:, -1:]
-        cell_idx = torch.searchsorted(cdf, u, right=True).squeeze(-1).clamp(max=cdf.shape[-1] - 1)
+        if cdf.stride(0) == 0:  # one fixed map for all: its CDF as 1-D boundaries
+            cell_idx = torch.searchsorted(cdf[0], u.squeeze(-1), right=True)
+        else:
+            cell_idx = torch.searchsorted(cdf, u, right=True).squeeze(-1)
+        cell_idx = cell_idx.clamp(max=cdf.shape[-1] - 1)
         if sym is not None:  # the cell of the bank's map → the same cell of its symmetry
             cell_idx = self._unsymmetries[sym, cell_idx]
         jitter = (torch.rand(k, 2, generator=self.gen, device=self.device) - 0.5) * cell
@@ -293,30 +417,48 @@ class OffRoadSim:
             raise ValueError(
                 "OffRoad: NaN in the action; allowed: finite (steering rad, speed m/s) pairs"
             )
-        action = action.to(self.device, torch.float32).reshape(self.n, 2)
+        action = action.to(self.device, torch.float32)
+        if action.shape != (self.n, 2) and not (self.n == 1 and action.shape == (2,)):
+            raise ValueError(
+                f"OffRoad: an action of shape {tuple(action.shape)}; expected shape "
+                f"({self.n}, 2): (steering rad, speed m/s) per vehicle"
+            )
+        action = action.reshape(self.n, 2)
         steer = action[:, 0].clamp(-self.max_steer, self.max_steer)
         speed = action[:, 1].clamp(self.min_speed, self.max_speed)
-        vel, hidden = self.model.rollout(self.hidden, self.model.commands(steer, speed))
-        v = vel[:, :-1]  # [B, K, 3] the velocity during each sub-step
-        if self.noise > 0:  # multiplicative, drawn per vehicle and command
-            noise = torch.randn(self.n, 1, 3, generator=self.gen, device=self.device)
-            v = v * (1 + self.noise * noise)
-        slide, forward, omega = v.unbind(-1)
+        vel, hidden = self.model.drive(self.hidden, steer, speed)  # [B, K+1, 3]
+        slide, forward, omega = vel.unbind(-1)  # index k: during sub-step k; K: after the last
         dt = self.dt
-        turned = torch.cumsum(omega, -1) * dt
-        mid_heading = self.heading.unsqueeze(-1) + turned - omega * (dt / 2)
+        forward0, slide0, omega0 = forward[:, :-1], slide[:, :-1], omega[:, :-1]  # [B, K]
+        turned = torch.cumsum(omega0, -1) * dt
+        half = omega0 * (dt / 2)  # the turn over half a sub-step
+        mid_heading = self.heading.unsqueeze(-1) + turned - half
         cos, sin = mid_heading.cos(), mid_heading.sin()
-        step_xy = torch.stack([forward * cos - slide * sin, forward * sin + slide * cos], -1) * dt
+        # The map-frame velocity that moves the vehicle through each sub-step, [B, K, 2].
+        v_map = torch.stack([forward0 * cos - slide0 * sin, forward0 * sin + slide0 * cos], -1)
+        if self.noise > 0:  # the published simulator's N(1, σ), per sub-step and map axis
+            noise = torch.randn(v_map.shape, generator=self.gen, device=self.device)
+            v_map = v_map * (1 + self.noise * noise)
+        step_xy = v_map * dt
         ends = self.pos.unsqueeze(1) + torch.cumsum(step_xy, 1)  # [B, K, 2]
         mids = ends - step_xy / 2
         inside = ((ends >= 0) & (ends <= self.size)).all(-1)  # [B, K]
         # A sub-step counts while the vehicle was inside at its start.
         alive = torch.cat([torch.ones_like(inside[:, :1]), inside[:, :-1]], 1).cumprod(-1)
-        speed_now = torch.hypot(forward, slide)
-        travel = speed_now * dt * sample_points(self._grid, mids, self.size)
-        prev_fwd = torch.cat([self.velocity[:, 1:2], forward[:, :-1]], 1)
-        penalty = self.low_speed_penalty * torch.exp(-self.low_speed_decay * speed_now)
-        penalty = penalty + self.accel_penalty * (forward - prev_fwd).abs() / dt
+        travel = torch.hypot(*step_xy.unbind(-1)) * sample_points(self._grid, mids, self.size)
+        penalty = self.low_speed_penalty * torch.exp(
+            -self.low_speed_decay * torch.hypot(forward0, slide0)
+        )
+        # c·|Δv|/dt, v the state's velocity vector in the map frame (centripetal part included:
+        # the published simulator's acceleration penalty), from the start of each sub-step to the
+        # next, so that a command's K changes and the next command's chain up. With heading
+        # θ_(k+1) = θ_k + 2h: |R(θ_(k+1)) y_(k+1) − R(θ_k) y_k| = |R(h) y_(k+1) − R(−h) y_k|.
+        ch, sh = half.cos(), half.sin()
+        forward1, slide1 = forward[:, 1:], slide[:, 1:]
+        dx, dy = (forward1 - forward0) * ch, (forward1 + forward0) * sh
+        if self.model.drift:
+            dx, dy = dx - (slide1 + slide0) * sh, dy + (slide1 - slide0) * ch
+        penalty = penalty + self.accel_penalty * torch.hypot(dx, dy) / dt
         terminated = ~inside.all(-1)
         reward = ((travel - penalty) * alive).sum(-1) - self.exit_penalty * terminated
         self.pos = ends[:, -1]
@@ -527,7 +669,9 @@ class OffRoadGymEnv(gym.Env):
     Observations are a ``Dict`` of ``observation`` (6,) and ``local_map`` (1, 20, 20), float32;
     actions a ``Box`` of (steering rad, speed m/s). Registered with ``max_episode_steps=100``, so
     gymnasium's ``TimeLimit`` truncates; leaving the map terminates. ``render_mode="rgb_array"``
-    draws the map, the path driven in this episode and the vehicle.
+    draws the map, the path driven in this episode and the vehicle. ``reset(options={"map": ...})``
+    picks the map of one episode. Environments of the same seed share one :class:`MapBank`, and a
+    seeded reset only re-seeds (it rebuilds no maps).
 
     Args:
         render_mode: ``None`` or ``"rgb_array"``.
@@ -555,6 +699,7 @@ class OffRoadGymEnv(gym.Env):
         )
         self._path: list[np.ndarray] = []
         self._seeded = False  # the simulation's generator, seeded at the first reset
+        self._map = self._active_map = params.get("map")  # the constructor's map, the current one
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {
@@ -563,7 +708,23 @@ class OffRoadGymEnv(gym.Env):
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode; ``options={"map": NAME_OR_PATH}`` drives it on that map (a bundled
+        name, a ``.npy`` / ``.png`` path, or ``None`` for procedural maps) instead of the
+        constructor's ``map``; any other option raises a one-line :class:`ConfigError`."""
         super().reset(seed=seed)
+        options = {} if options is None else options
+        if not isinstance(options, Mapping) or set(options) - {"map"}:
+            bad = sorted(map(str, options)) if isinstance(options, Mapping) else repr(options)
+            raise ConfigError(f"OffRoad reset options={bad}; allowed: {{'map': NAME_OR_PATH}}")
+        spec = options.get("map", self._map)
+        if spec is not None and not isinstance(spec, (str, os.PathLike)):
+            raise ConfigError(
+                f"options['map']={spec!r}; allowed: a bundled map name, a .npy/.png path or None"
+            )
+        if spec != self._active_map:
+            label = "options['map']" if "map" in options else "map"
+            self.sim.set_map(spec, label=label)
+            self._active_map = spec
         if seed is not None:
             self.sim.seed(seed)
         elif not self._seeded:
@@ -574,9 +735,13 @@ class OffRoadGymEnv(gym.Env):
         return self._obs(), {}
 
     def step(self, action):
-        reward, terminated, truncated = self.sim.step(
-            torch.as_tensor(np.asarray(action), dtype=torch.float32)
-        )
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (2,):
+            raise ValueError(
+                f"OffRoad: an action of shape {action.shape}; expected shape (2,): "
+                "(steering rad, speed m/s)"
+            )
+        reward, terminated, truncated = self.sim.step(torch.from_numpy(action))
         self._path.append(self.sim.pos[0].numpy().copy())
         return self._obs(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), {}
 

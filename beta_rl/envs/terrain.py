@@ -28,7 +28,9 @@ __all__ = [
     "BUNDLED_MAPS",
     "TerrainConfig",
     "load_map",
+    "map_parameters",
     "procedural_maps",
+    "render_maps",
     "padded",
     "sample_grid",
     "sample_points",
@@ -76,23 +78,65 @@ def procedural_maps(
     n: int, gen: torch.Generator, cfg: TerrainConfig = TerrainConfig()
 ) -> torch.Tensor:
     """``n`` random maps, shape ``[n, cells, cells]``, on ``gen``'s device."""
+    return render_maps(map_parameters(n, gen, cfg), cfg)
+
+
+def map_parameters(
+    n: int, gen: torch.Generator, cfg: TerrainConfig = TerrainConfig()
+) -> dict[str, torch.Tensor]:
+    """The random draws of :func:`procedural_maps` for ``n`` maps (small tensors, leading
+    dimension ``n``): parameters drawn from several generators can be concatenated along it and
+    rendered in one :func:`render_maps` call."""
     device = gen.device
+    size = cfg.size
+    p = {"coarse": torch.rand(n, 1, 6, 6, generator=gen, device=device)}
+    if cfg.obstacles > 0:
+        p["obstacle_at"] = _rand(gen, n, cfg.obstacles, 2, high=size, device=device)
+        p["obstacle_radius"] = _rand(
+            gen,
+            n,
+            cfg.obstacles,
+            low=cfg.obstacle_radius[0],
+            high=cfg.obstacle_radius[1],
+            device=device,
+        )
+    p["loop_centre"] = size / 2 + _rand(gen, n, 2, low=-1.0, high=1.0, device=device)
+    p["loop_radius"] = _rand(
+        gen, n, 1, low=cfg.loop_radius[0], high=cfg.loop_radius[1], device=device
+    )
+    harmonics = []
+    for _ in (2, 3):
+        amp = _rand(gen, n, 1, high=cfg.loop_wobble, device=device)
+        harmonics.append(torch.cat([amp, _rand(gen, n, 1, high=2 * math.pi, device=device)], -1))
+    p["loop_harmonics"] = torch.stack(harmonics, 1)  # [n, 2, (amplitude, phase)]
+    trails = []
+    for _ in range(cfg.crossing_trails):
+        angle = _rand(gen, n, 1, high=math.pi, device=device)
+        offset = _rand(gen, n, 1, low=-size / 4, high=size / 4, device=device)
+        amp = _rand(gen, n, 1, high=2.0, device=device)
+        freq = _rand(gen, n, 1, low=0.1, high=0.3, device=device)
+        shift = _rand(gen, n, 1, high=2 * math.pi, device=device)
+        trails.append(torch.cat([angle, offset, amp, freq, shift], -1))
+    p["trails"] = torch.stack(trails, 1) if trails else torch.zeros(n, 0, 5, device=device)
+    return p
+
+
+def render_maps(
+    params: dict[str, torch.Tensor], cfg: TerrainConfig = TerrainConfig()
+) -> torch.Tensor:
+    """The maps ``[n, cells, cells]`` of :func:`map_parameters`' draws (no randomness here)."""
+    coarse = params["coarse"]
+    n, device = coarse.shape[0], coarse.device
     cells, size = cfg.cells, cfg.size
     # Rough ground: bicubic upsampling of a coarse random grid, rescaled to [rough_low, rough_high].
-    coarse = torch.rand(n, 1, 6, 6, generator=gen, device=device)
     noise = F.interpolate(coarse, size=(cells, cells), mode="bicubic", align_corners=True)
     noise = noise.clamp(0.0, 1.0).view(n, cells * cells)
     value = cfg.rough_low + (cfg.rough_high - cfg.rough_low) * noise
     centres = _cell_centres(cfg, device)  # [P, 2]
 
     if cfg.obstacles > 0:
-        k = cfg.obstacles
-        where = _rand(gen, n, k, 2, high=size, device=device)
-        radius = _rand(
-            gen, n, k, low=cfg.obstacle_radius[0], high=cfg.obstacle_radius[1], device=device
-        )
-        dist = torch.cdist(centres.expand(n, -1, -1), where)  # [n, P, k]
-        hit = (dist < radius.unsqueeze(1)).any(-1)
+        dist = torch.cdist(centres.expand(n, -1, -1), params["obstacle_at"])  # [n, P, k]
+        hit = (dist < params["obstacle_radius"].unsqueeze(1)).any(-1)
         value = torch.where(hit, torch.full_like(value, cfg.obstacle_value), value)
 
     # Trails as implicit curves g(p) = 0, the distance to them taken to first order, |g| / |∇g|
@@ -100,23 +144,18 @@ def procedural_maps(
     # ρ = R + Σ_m a_m cos(mφ + p_m) in polar coordinates about a jittered centre, and trails from
     # edge to edge, w = A sin(k u + p) across a line through the map at a random angle.
     x, y = centres[:, 0], centres[:, 1]  # [P]
-    centre = size / 2 + _rand(gen, n, 2, low=-1.0, high=1.0, device=device)
+    centre = params["loop_centre"]
     dx, dy = x - centre[:, :1], y - centre[:, 1:]  # [n, P]
     rho, phi = torch.hypot(dx, dy).clamp_min(1e-3), torch.atan2(dy, dx)
-    radius = _rand(gen, n, 1, low=cfg.loop_radius[0], high=cfg.loop_radius[1], device=device)
+    radius = params["loop_radius"]
     slope = torch.zeros_like(rho)
-    for m in (2, 3):
-        amp = _rand(gen, n, 1, high=cfg.loop_wobble, device=device)
-        shift = _rand(gen, n, 1, high=2 * math.pi, device=device)
+    for i, m in enumerate((2, 3)):
+        amp, shift = params["loop_harmonics"][:, i, 0:1], params["loop_harmonics"][:, i, 1:2]
         radius = radius + amp * torch.cos(m * phi + shift)
         slope = slope - amp * m * torch.sin(m * phi + shift)
     dist = (rho - radius).abs() / torch.sqrt(1 + (slope / rho) ** 2)
-    for _ in range(cfg.crossing_trails):
-        angle = _rand(gen, n, 1, high=math.pi, device=device)
-        offset = _rand(gen, n, 1, low=-size / 4, high=size / 4, device=device)
-        amp = _rand(gen, n, 1, high=2.0, device=device)
-        freq = _rand(gen, n, 1, low=0.1, high=0.3, device=device)
-        shift = _rand(gen, n, 1, high=2 * math.pi, device=device)
+    for trail in params["trails"].unbind(1):
+        angle, offset, amp, freq, shift = trail.split(1, -1)
         u = (x - size / 2) * torch.cos(angle) + (y - size / 2) * torch.sin(angle)
         w = -(x - size / 2) * torch.sin(angle) + (y - size / 2) * torch.cos(angle) - offset
         across = w - amp * torch.sin(freq * u + shift)
@@ -167,12 +206,15 @@ def sample_grid(padded_maps: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return out.squeeze(1)
 
 
-def load_map(spec: str, cfg: TerrainConfig = TerrainConfig()) -> torch.Tensor:
+def load_map(
+    spec: str, cfg: TerrainConfig = TerrainConfig(), label: str = "env.kwargs.map"
+) -> torch.Tensor:
     """A fixed map: a bundled name (:data:`BUNDLED_MAPS`) or a ``.npy`` / grey-scale ``.png`` file.
 
     ``.npy`` values are traversabilities, finite and within [obstacle_value, trail_value]; a
     ``.png``'s grey levels 0..255 map linearly onto [obstacle_value, trail_value]. Either must be
-    ``cells × cells``. The file's first row is the north edge.
+    ``cells × cells``. The file's first row is the north edge. ``label`` names the setting in
+    the error messages (the config key, or a gymnasium reset option).
 
     Raises:
         ConfigError: a one-line message for a missing, unreadable or malformed file.
@@ -185,11 +227,9 @@ def load_map(spec: str, cfg: TerrainConfig = TerrainConfig()) -> torch.Tensor:
         path = Path(spec).expanduser()
         allowed = f"allowed: {', '.join(BUNDLED_MAPS)}, a .npy file or a grey-scale .png file"
         if path.suffix.lower() not in (".npy", ".png"):
-            raise ConfigError(
-                f"env.kwargs.map={spec}: not a bundled map or a .npy/.png file; {allowed}"
-            )
+            raise ConfigError(f"{label}={spec}: not a bundled map or a .npy/.png file; {allowed}")
         if not path.is_file():
-            raise ConfigError(f"env.kwargs.map={spec}: no such file; {allowed}")
+            raise ConfigError(f"{label}={spec}: no such file; {allowed}")
         try:
             if path.suffix.lower() == ".npy":
                 array = np.load(path, allow_pickle=False)
@@ -201,24 +241,24 @@ def load_map(spec: str, cfg: TerrainConfig = TerrainConfig()) -> torch.Tensor:
                     rgb = image[..., :3].astype(np.int64)
                     if not (rgb == rgb[..., :1]).all():
                         raise ConfigError(
-                            f"env.kwargs.map={spec}: a colour image; allowed: grey-scale .png"
+                            f"{label}={spec}: a colour image; allowed: grey-scale .png"
                         )
                     image = image[..., 0]
                 if image.dtype != np.uint8:
                     raise ConfigError(
-                        f"env.kwargs.map={spec}: {image.dtype} pixels; allowed: 8-bit grey-scale"
+                        f"{label}={spec}: {image.dtype} pixels; allowed: 8-bit grey-scale"
                     )
                 array = low + (high - low) * image.astype(np.float64) / 255.0
         except ConfigError:
             raise
         except Exception as err:  # numpy/imageio raise many types for a corrupt file
             raise ConfigError(
-                f"env.kwargs.map={spec}: cannot be read ({type(err).__name__}: {err})"
+                f"{label}={spec}: cannot be read ({type(err).__name__}: {err})"
             ) from None
     array = np.asarray(array)
     if array.shape != (cfg.cells, cfg.cells) or not np.issubdtype(array.dtype, np.number):
         raise ConfigError(
-            f"env.kwargs.map={spec}: a {array.dtype} array of shape {array.shape}; "
+            f"{label}={spec}: a {array.dtype} array of shape {array.shape}; "
             f"allowed: a {cfg.cells} × {cfg.cells} grid of numbers"
         )
     finite = np.isfinite(array).all()
@@ -226,7 +266,7 @@ def load_map(spec: str, cfg: TerrainConfig = TerrainConfig()) -> torch.Tensor:
         shown = array[np.isfinite(array)]
         span = f"[{shown.min():.3g}, {shown.max():.3g}]" if shown.size else "no finite values"
         raise ConfigError(
-            f"env.kwargs.map={spec}: values {span}{'' if finite else ' and NaN/inf'}; allowed: "
+            f"{label}={spec}: values {span}{'' if finite else ' and NaN/inf'}; allowed: "
             f"finite values in [{low}, {high}]"
         )
     return torch.as_tensor(array[::-1].copy(), dtype=torch.float32)  # row 0 = south
