@@ -118,32 +118,73 @@ class GaussianHead(nn.Module):
     """μ and σ of a Gaussian, in units of the half-range h around the interval's centre c.
 
     μ = c + h·x₁ (a linear output, §4). With ``sigma="softplus"`` the network models the
-    *variance*, as §4 says: σ² = h²·(softplus(x₂) + 1e-8). With ``sigma="tanh"`` σ is squashed into
-    [1e-4, h] (the ACER setting of §4.2): σ = 1e-4 + (h − 1e-4)·(tanh(x₂) + 1)/2. Working in units of
-    h gives the same network and learning rate the same meaning on every task.
+    *variance*, as §4 says: σ² = h²·(softplus(x₂ + s₀) + 1e-8). With ``sigma="tanh"`` σ is squashed
+    into [1e-4, h] (the ACER setting of §4.2): σ = 1e-4 + (h − 1e-4)·(tanh(x₂ + s₀) + 1)/2. Working
+    in units of h gives the same network and learning rate the same meaning on every task.
+
+    The fixed offset s₀ sets the initial σ of a network whose output starts at 0 (as
+    :func:`~beta_rl.models.linear_readout` does): ``sigma_init`` = σ/h at x₂ = 0. ``None`` keeps
+    s₀ = 0, i.e. σ/h = √softplus(0) ≈ 0.83 (softplus) or ≈ 0.5 (tanh).
 
     Args:
         center: c, shape ``[d]``.
         half_range: h, shape ``[d]``.
         sigma: ``"softplus"`` or ``"tanh"``.
+        sigma_init: σ/h at x₂ = 0, in (0, ∞) for softplus and in (1e-4/h, 1) for tanh; or None.
     """
 
-    def __init__(self, center: torch.Tensor, half_range: torch.Tensor, sigma: str = "softplus"):
+    def __init__(
+        self,
+        center: torch.Tensor,
+        half_range: torch.Tensor,
+        sigma: str = "softplus",
+        sigma_init: float | None = None,
+    ):
         super().__init__()
         if sigma not in SIGMA_MODES:
             raise ValueError(f"sigma={sigma!r}; allowed: {', '.join(SIGMA_MODES)}")
         self.sigma = sigma
         self.register_buffer("center", center.clone())
         self.register_buffer("half_range", half_range.clone())
+        self.register_buffer("offset", sigma_offset(sigma, sigma_init, half_range))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         m, s = x.chunk(2, dim=-1)
+        s = s + self.offset
         loc = self.center + self.half_range * m
         if self.sigma == "softplus":
             scale = self.half_range * (F.softplus(s) + VAR_MIN).sqrt()
         else:
             scale = SIGMA_MIN + (self.half_range - SIGMA_MIN) * (torch.tanh(s) + 1.0) / 2.0
         return loc, scale
+
+
+def sigma_offset(sigma: str, sigma_init: float | None, half_range: torch.Tensor) -> torch.Tensor:
+    """The pre-activation offset s₀ of :class:`GaussianHead` that gives σ = ``sigma_init``·h at
+    a zero network output (0 for ``sigma_init=None``), shape of ``half_range``.
+
+    Raises:
+        ConfigError: for a ``sigma_init`` the σ parametrisation cannot reach.
+    """
+    zero = torch.zeros_like(half_range, dtype=torch.float32)
+    if sigma_init is None:
+        return zero
+    r = float(sigma_init)
+    if sigma == "softplus":
+        if not r > 0:
+            raise ConfigError(
+                f"dist.sigma_init={sigma_init}: must be > 0 (σ/h) with sigma=softplus"
+            )
+        v = torch.tensor(r * r - VAR_MIN, dtype=torch.float64).clamp_min(1e-12)
+        return zero + (v + torch.log(-torch.expm1(-v))).float()  # softplus⁻¹(r² − 1e-8)
+    lowest = float((SIGMA_MIN / half_range).max())
+    if not lowest < r < 1:
+        raise ConfigError(
+            f"dist.sigma_init={sigma_init}: must be in ({lowest:.3g}, 1) (σ/h) with sigma=tanh"
+        )
+    h = half_range.double()
+    u = 2 * (r * h - SIGMA_MIN) / (h - SIGMA_MIN) - 1  # tanh(s₀)
+    return torch.atanh(u).float()
 
 
 def param_keys(dist: str) -> tuple[str, ...]:
@@ -208,6 +249,7 @@ def make_actor(
     sigma: str = "softplus",
     in_keys: list[str] | None = None,
     components: int = DEFAULT_COMPONENTS,
+    sigma_init: float | None = None,
 ) -> ProbabilisticActor:
     """Build a ``ProbabilisticActor`` for one of :data:`ALL_DISTS`.
 
@@ -220,6 +262,8 @@ def make_actor(
         sigma: for Gaussian-like dists, ``"softplus"`` (σ² = softplus, §4) or ``"tanh"`` (§4.2).
         in_keys: the TensorDict keys the network reads; default ``["observation"]``.
         components: K, for ``dist="beta_mixture"``.
+        sigma_init: for Gaussian-like dists, σ/h at a zero network output (see
+            :class:`GaussianHead`); None: the parametrisation's own value at 0.
 
     Returns:
         An actor writing the parameter keys (:func:`param_keys`), ``action`` and
@@ -250,10 +294,10 @@ def make_actor(
         dist_in_keys = {"loc": keys[0], "scale": keys[1]}
         if dist == "tanh_normal":
             # TanhNormal squashes a Gaussian on the pre-tanh scale: centre 0, unit half-range.
-            head = GaussianHead(torch.zeros_like(low), torch.ones_like(low), sigma)
+            head = GaussianHead(torch.zeros_like(low), torch.ones_like(low), sigma, sigma_init)
             dist_class = TanhNormal
         else:
-            head = GaussianHead((high + low) / 2, (high - low) / 2, sigma)
+            head = GaussianHead((high + low) / 2, (high - low) / 2, sigma, sigma_init)
             dist_class = BoundedNormal if dist == "gaussian" else TruncatedNormal
             if dist == "gaussian":
                 dist_kwargs = {**dist_kwargs, "clip": clip}

@@ -3,9 +3,14 @@
 ``beta-rl-report SWEEP_DIR`` groups the finished runs of a sweep by their overrides
 (seed aside), draws one panel per environment (or per value of ``--panel KEY``, e.g.
 ``replay_ratio``) with mean ± 1 std over seeds against frames, and writes ``report.png`` and
-``report.md`` into SWEEP_DIR: per group the final return (mean ± std), its interquartile mean with a
-95% bootstrap interval, the frames to ``--threshold``, and the Beta/Gaussian ratio (where both
-final means are positive) and difference.
+``report.md`` into SWEEP_DIR: per group the final return (the mean of a run's last 3
+evaluations; mean ± std over runs), the mean and, from 4 runs on, the interquartile mean with 95%
+bootstrap intervals, the frames to ``--threshold`` (of the mean curve, and per run), and the
+Beta/Gaussian ratio (where both final means are positive) and difference.
+
+``beta-rl-report --tuning SWEEP_DIR [--write-tuned conf/tuned]`` prints the table of a tuning
+sweep (``+experiment=fig4_1_tune``) and, with ``--write-tuned``, writes each winner's settings as
+the per-(algo, env, dist) defaults of the ``tuned`` config group.
 
 ``beta-rl-report --rollouts OUT.png RUN_DIR...`` draws, for each run of the off-road
 task, deterministic episodes of its last checkpoint's policy on the same procedural maps (one row
@@ -30,10 +35,12 @@ __all__ = [
     "aggregate",
     "atv_rollouts",
     "bootstrap_ci",
+    "export_curves",
     "find_runs",
     "iqm",
     "plot_learning_curve",
     "report",
+    "tuning",
 ]
 
 
@@ -157,10 +164,15 @@ def report(
         raise FileNotFoundError(f"no finished runs under {sweep_dir}")
     fig = Figure(figsize=(5.5 * len(groups), 3.8), dpi=100)
     axes = fig.subplots(1, len(groups), squeeze=False)
-    reach = f" | frames to {threshold:g}" if threshold is not None else ""
+    reach = (
+        f" | frames to {threshold:g}: mean curve | runs reaching it, median frames"
+        if threshold is not None
+        else ""
+    )
     lines = [
-        f"| {panel} | group | seeds | final {metric} (mean ± std) | IQM [95% bootstrap CI]{reach} |",
-        "| --- | --- | --- | --- | ---" + (" | --- |" if threshold is not None else " |"),
+        f"| {panel} | group | seeds | final (mean ± std) | mean [95% CI] | IQM [95% CI]{reach} |",
+        "| --- | --- | --- | --- | --- | ---"
+        + (" | --- | --- |" if threshold is not None else " |"),
     ]
     ratios = []
     for ax, (env, by_label) in zip(axes[0], sorted(groups.items()), strict=True):
@@ -169,16 +181,26 @@ def report(
             x, mean, std = aggregate(dirs, metric)
             ax.plot(x, mean, label=f"{label} (n={len(dirs)})")
             ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-            finals = np.array([read_metrics(d)[metric][-1][1] for d in dirs])
+            finals = np.array([final_return(d, metric) for d in dirs])
             finals_by_label[label] = finals
-            low, high = bootstrap_ci(finals)
+            low, high = bootstrap_ci(finals, stat=np.mean)
             row = (
                 f"| {env} | {label} | {len(dirs)} | {finals.mean():.1f} ± {finals.std():.1f} | "
-                f"{iqm(finals):.1f} [{low:.1f}, {high:.1f}]"
+                f"{finals.mean():.1f} [{low:.1f}, {high:.1f}] | "
             )
+            if len(dirs) >= 4:  # an IQM of fewer runs trims nothing: it is the mean
+                low, high = bootstrap_ci(finals)
+                row += f"{iqm(finals):.1f} [{low:.1f}, {high:.1f}]"
+            else:
+                row += f"— (n = {len(dirs)})"
             if threshold is not None:
                 hit = np.nonzero(mean >= threshold)[0]
                 row += f" | {int(x[hit[0]]):,}" if hit.size else " | not reached"
+                per_run = [frames_to(d, threshold, metric) for d in dirs]
+                reached = [f for f in per_run if f is not None]
+                row += f" | {len(reached)}/{len(dirs)}" + (
+                    f", {int(np.median(reached)):,}" if reached else ""
+                )
             lines.append(row + " |")
         for label, finals in finals_by_label.items():
             other = label.replace("dist=beta", "dist=gaussian")
@@ -207,6 +229,135 @@ def report(
     fig.savefig(png)
     md.write_text("\n".join(lines) + "\n")
     return png, md
+
+
+#: The config keys a tuning sweep (``+experiment=fig4_1_tune``) varies, besides the seed.
+TUNED_KEYS = ("algo.lr_actor", "algo.lr_critic", "dist.sigma", "dist.sigma_init")
+
+
+def final_return(run_dir: str | Path, metric: str = "eval/return", last: int = 3) -> float:
+    """The selection rule's number: the mean of a run's last ``last`` evaluations."""
+    values = [v for _, v in read_metrics(run_dir)[metric][-last:]]
+    return float(np.mean(values))
+
+
+def export_curves(sweep_dir: str | Path, out: str | Path, metric: str = "eval/return") -> Path:
+    """Write the ``metric`` curve of every finished run under ``sweep_dir`` to one compact CSV
+    (``algo,env,dist,seed,frames,value``; a Gaussian's σ options in ``dist``, e.g.
+    ``gaussian[sigma=tanh]``), small enough to commit beside the figures it makes."""
+    rows = ["algo,env,dist,seed,frames,value"]
+    for config_file in sorted(Path(sweep_dir).glob("**/.hydra/config.yaml")):
+        run = config_file.parent.parent
+        if not (run / "learning_curve.png").exists():
+            continue
+        cfg = OmegaConf.load(config_file)
+        options = ";".join(
+            f"{k}={cfg.dist[k]}"
+            for k in ("clip", "sigma", "sigma_init")
+            if cfg.dist.get(k) is not None
+        )
+        dist = f"{cfg.dist.name}[{options}]" if options else cfg.dist.name
+        for frames, value in read_metrics(run)[metric]:
+            rows.append(
+                f"{cfg.algo.name},{cfg.env.name},{dist},{cfg.seed},{int(frames)},{value:.4g}"
+            )
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text("\n".join(rows) + "\n")
+    return Path(out)
+
+
+def frames_to(run_dir: str | Path, threshold: float, metric: str = "eval/return") -> int | None:
+    """The frames of a run's first evaluation at or above ``threshold`` (None: never)."""
+    for frames, value in read_metrics(run_dir)[metric]:
+        if value >= threshold:
+            return int(frames)
+    return None
+
+
+def tuning(sweep_dir: str | Path, write: str | Path | None = None) -> str:
+    """The table of a tuning sweep and its winners.
+
+    Every finished run is grouped by (env, dist, the :data:`TUNED_KEYS` it sets); a group's score
+    is the mean over its seeds of :func:`final_return`, −inf if a run failed (diverged: a NaN
+    stopped it, see ``<run>/FAILED``). Per (env, dist) the group with the
+    highest score wins; with ``write``, those of its settings that differ from the config
+    groups' own values go to ``write/<algo>_<env>_<dist>.yaml``, the ``tuned`` config group that
+    ``conf/config.yaml`` reads for that combination (a winner equal to the groups' values gets no
+    file, and a stale one is removed: the default job's values stay in ``conf/algo/ac.yaml``).
+
+    Returns:
+        The markdown table (winners in bold), one row per group.
+    """
+    groups: dict[tuple, list[tuple[int, float]]] = defaultdict(list)
+    for config_file in sorted(Path(sweep_dir).glob("**/.hydra/config.yaml")):
+        run = config_file.parent.parent
+        failed = (run / "FAILED").exists()  # diverged or crashed: the setting cannot win
+        if not failed and not (run / "learning_curve.png").exists():
+            print(f"beta-rl-report: skipping unfinished run {run}", file=sys.stderr)
+            continue
+        cfg = OmegaConf.load(config_file)
+        settings = tuple(
+            (k, OmegaConf.select(cfg, k))
+            for k in TUNED_KEYS
+            if OmegaConf.select(cfg, k) is not None
+        )
+        key = (cfg.algo.name, cfg.env.name, cfg.dist.name, settings)
+        groups[key].append((int(cfg.seed), float("-inf") if failed else final_return(run)))
+    if not groups:
+        raise FileNotFoundError(f"no finished runs under {sweep_dir}")
+    score = {k: float(np.mean([v for _, v in runs])) for k, runs in groups.items()}
+    best: dict[tuple, tuple] = {}
+    for key in groups:
+        head = key[:3]
+        if head not in best or score[key] > score[best[head]]:
+            best[head] = key
+    lines = [
+        "| algo | env | dist | settings | seeds | final return per seed | mean |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for key in sorted(groups, key=lambda k: (k[:3], -score[k])):
+        runs = sorted(groups[key])
+        mark = "**" if best[key[:3]] == key else ""
+        settings = " ".join(f"{k.split('.')[-1]}={v}" for k, v in key[3])
+        per_seed = ", ".join(f"{v:.1f}" for _, v in runs)
+        lines.append(
+            f"| {key[0]} | {key[1]} | {key[2]} | {mark}{settings}{mark} | "
+            f"{','.join(str(s) for s, _ in runs)} | {per_seed} | {mark}{score[key]:.1f}{mark} |"
+        )
+    if write is not None:
+        Path(write).mkdir(parents=True, exist_ok=True)
+        for (algo, env, dist), key in sorted(best.items()):
+            defaults = _untuned_config(algo, env, dist)
+            body: dict = {}
+            for k, v in key[3]:
+                if OmegaConf.select(defaults, k) != v:  # only what differs from the groups' YAML
+                    group, name = k.split(".")
+                    body.setdefault(group, {})[name] = v
+            target = Path(write) / f"{algo}_{env}_{dist}.yaml"
+            if not body:  # the winner is the groups' own default (e.g. conf/algo/ac.yaml's)
+                target.unlink(missing_ok=True)
+                continue
+            seeds = ",".join(str(s) for s, _ in sorted(groups[key]))
+            sweep = Path(sweep_dir).resolve()
+            n = len([k for k in groups if k[:3] == (algo, env, dist)])
+            text = (
+                f"# @package _global_\n# Chosen by `beta-rl-report --tuning` from the sweep "
+                f"{sweep.parent.name}/{sweep.name}:\n# the best mean final return "
+                f"({score[key]:.1f}) over seeds {seeds} among {n} settings.\n"
+                "# Command-line overrides still win.\n"
+            )
+            target.write_text(text + OmegaConf.to_yaml(OmegaConf.create(body)))
+    return "\n".join(lines) + "\n"
+
+
+def _untuned_config(algo: str, env: str, dist: str):
+    """The composed config of ``algo=… env=… dist=…`` without the ``tuned`` group, resolved."""
+    from hydra import compose, initialize_config_module
+
+    with initialize_config_module("beta_rl.conf", version_base=None):
+        cfg = compose("config", overrides=[f"algo={algo}", f"env={env}", f"dist={dist}", "~tuned"])
+    OmegaConf.resolve(cfg)
+    return cfg
 
 
 def atv_rollouts(
@@ -279,7 +430,25 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--threshold", type=float, help="report the frames to reach this value")
     parser.add_argument("--rollouts", type=Path, metavar="OUT.png", help="draw ATV rollouts")
     parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument(
+        "--tuning", action="store_true", help="the table and winners of a tuning sweep"
+    )
+    parser.add_argument(
+        "--write-tuned", type=Path, metavar="DIR", help="with --tuning: write the winners' YAMLs"
+    )
+    parser.add_argument(
+        "--curves", type=Path, metavar="OUT.csv", help="also write every run's curve to one CSV"
+    )
     args = parser.parse_args(argv)
+    if args.curves:
+        print(f"wrote {export_curves(args.sweep_dir[0], args.curves, args.metric)}")
+    if args.tuning:
+        try:
+            print(tuning(args.sweep_dir[0], args.write_tuned), end="")
+        except FileNotFoundError as err:
+            print(f"beta-rl-report: error: {err}", file=sys.stderr)
+            sys.exit(2)
+        return
     if args.rollouts:
         try:
             print(f"wrote {atv_rollouts(args.sweep_dir, args.rollouts, args.episodes)}")

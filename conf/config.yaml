@@ -6,6 +6,9 @@ defaults:
   - env: pendulum     # pendulum | mountaincar | inverted_pendulum | inverted_double_pendulum |
                       # humanoid | hopper | halfcheetah | walker2d | ant | atv
   - logger: wandb     # wandb (offline) | csv | tensorboard | none
+  # Per-(algo, env, dist) settings chosen by a tuning protocol (conf/tuned/README.md), if any;
+  # command-line overrides still win.
+  - optional tuned: ${algo}_${env}_${dist}
   - _self_
 
 seed: 0                            # seeds torch, numpy, the environments and the RBF features

@@ -46,6 +46,7 @@ def test_defaults_are_the_papers_settings():
         ("device=tpu", "device=tpu; allowed: auto, cpu, cuda, cuda:N, mps"),
         ("algo.lr_actor=-0.1", "algo.lr_actor=-0.1: must be > 0.0"),
         ("algo.gamma=1.5", "algo.gamma=1.5: must be > 0.0 and <= 1.0"),
+        ("algo.max_grad_norm=0", "algo.max_grad_norm=0: must be > 0.0"),
         ("eval.episodes=0", "eval.episodes=0: must be an integer >= 1"),
         ("logger.backend=mlflow", "logger.backend=mlflow; allowed: wandb, csv, tensorboard, none"),
     ],
@@ -53,6 +54,23 @@ def test_defaults_are_the_papers_settings():
 def test_bad_values_raise_one_line_errors(override, message):
     with pytest.raises(ConfigError) as err:
         validate(compose_config(override))
+    assert str(err.value) == message
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["dist.sigma_init=0"], "dist.sigma_init=0: must be > 0.0"),
+        (
+            ["dist.sigma=tanh", "dist.sigma_init=1.0"],
+            "dist.sigma_init=1.0: must be < 1 (σ/h) with sigma=tanh",
+        ),
+        (["dist.sigma=tanh", "dist.sigma_init=2"], "dist.sigma_init=2: must be > 0.0 and <= 1.0"),
+    ],
+)
+def test_bad_gaussian_sigma_init_is_a_one_line_error(overrides, message):
+    with pytest.raises(ConfigError) as err:
+        validate(compose_config("dist=gaussian", *overrides))
     assert str(err.value) == message
 
 

@@ -15,7 +15,21 @@ from cli import group_options
 from tests.conftest import compose_config, run_cli
 
 PRESETS = {
-    "fig4_1": ("ac", {"env": "mountaincar,pendulum", "dist": "beta,gaussian", "seed": "0,1,2"}),
+    "fig4_1": (
+        "ac",
+        {"env": "mountaincar,pendulum", "dist": "beta,gaussian", "seed": "0,1,2,3,4,5,6,7,8,9"},
+    ),
+    "fig4_1_tune": (
+        "ac",
+        {
+            "env": "pendulum,mountaincar",
+            "+fig4_1_variant": "beta,gaussian_softplus_050,gaussian_softplus_080,"
+            "gaussian_tanh_050,gaussian_tanh_080",
+            "algo.lr_actor": "0.001,0.003,0.01,0.03,0.1",
+            "algo.lr_critic": "0.3,1.0",
+            "seed": "100,101,102",
+        },
+    ),
     "fig4_2_trpo": ("trpo", {"dist": "beta,gaussian", "seed": "0,1,2"}),
     "fig4_2_acer": ("acer", {"dist": "beta,gaussian", "seed": "0,1,2"}),
     "fig4_3": ("acer", {"replay_ratio": "0.25,1,4", "dist": "beta,gaussian", "seed": "0,1,2"}),
@@ -82,3 +96,51 @@ def test_a_quick_preset_sweep_runs_and_reports(tmp_path):
     png, md = report(sweep)
     table = md.read_text()
     assert png.exists() and "dist=beta" in table and "dist=gaussian" in table
+
+
+def test_tuned_defaults_follow_the_algo_env_dist_choice_and_yield_to_overrides():
+    tuned = Path(conf.__file__).parent / "tuned"
+    files = sorted(tuned.glob("ac_*.yaml"))
+    assert files
+    # The default job's values are conf/algo/ac.yaml's own, so that an edit there reaches it.
+    assert not (tuned / "ac_pendulum_beta.yaml").exists()
+    for f in files:
+        _, env, dist = f.stem.split("_", 2)
+        cfg = compose_config(f"env={env}", f"dist={dist}")
+        expected = OmegaConf.load(f)
+        for group in ("algo", "dist"):
+            for key, value in expected.get(group, {}).items():
+                assert cfg[group][key] == value, (f.name, group, key)
+    # A command-line value wins over the tuned one; another algorithm reads no ac file.
+    assert compose_config("algo.lr_actor=0.123").algo.lr_actor == 0.123
+    assert "lr_actor" not in compose_config("algo=trpo").algo
+
+
+def test_tuning_table_picks_the_best_mean_final_return(tmp_path):
+    sweep = tmp_path / "sweep"
+    result = run_cli(
+        "-m",
+        "algo.lr_actor=0.1,0.000001",
+        "seed=100",
+        "total_frames=640",
+        "logger=csv",
+        "algo.num_envs=32",
+        "eval.episodes=2",
+        "eval.interval_frames=160",
+        f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    from beta_rl.report import final_return, tuning
+
+    runs = {
+        OmegaConf.load(p / ".hydra" / "config.yaml").algo.lr_actor: final_return(p)
+        for p in sweep.iterdir()
+        if p.is_dir()
+    }
+    table = tuning(sweep, write=tmp_path / "tuned")
+    winner = max(runs, key=runs.get)
+    assert f"| ac | pendulum | beta | **lr_actor={winner} lr_critic=" in table
+    assert table.count("**") == 4  # one winner: its settings and its score in bold
+    written = OmegaConf.load(tmp_path / "tuned" / "ac_pendulum_beta.yaml")
+    assert written.algo.lr_actor == winner

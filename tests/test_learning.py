@@ -1,5 +1,5 @@
-"""Slow learning tests: the §4.1 actor-critic must improve on its untrained policy; TRPO must
-solve InvertedPendulum."""
+"""Learning tests. The gate (fast suite, `make test`): the default job must still learn, and so
+must TRPO on InvertedPendulum. The `slow` ones (`make test-all`) run longer budgets."""
 
 from __future__ import annotations
 
@@ -10,25 +10,49 @@ from beta_rl.loggers import read_metrics
 from beta_rl.train import train
 from tests.conftest import compose_config
 
-SEEDS = (0, 1, 2)
-BUDGET = 300_000  # frames per seed (about 2 minutes each on 2 CPU cores)
-MARGIN = 300.0  # required gain of the mean deterministic return over the untrained policy
+GATE_FRAMES = 120_000  # Beta passes about -400 by 60,000-80,000 frames (README, Figure 4.1)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gate_default_actor_critic_learns_pendulum(tmp_path, seed):
+    """The default job (Beta actor-critic on Pendulum, the tuned defaults) on two seeds: the
+    mean of its last two evaluations gains at least 400 on the untrained policy (about -1,100)
+    and beats -700. A policy that does not learn stays at -1,100 to -1,500."""
+    cfg = compose_config(
+        f"seed={seed}", f"total_frames={GATE_FRAMES}", "logger=none", "eval.interval_frames=20000"
+    )
+    train(cfg, tmp_path)
+    evals = read_metrics(tmp_path)["eval/return"]
+    assert evals[0][0] == 0
+    untrained, final = evals[0][1], float(np.mean([v for _, v in evals[-2:]]))
+    assert final - untrained > 400 and final > -700, f"untrained {untrained:.0f}, final {evals}"
+
+
+def test_gate_trpo_learns_inverted_pendulum(tmp_path):
+    """TRPO with the Beta policy: from about 5-10 (untrained) to at least 500 of the 1,000
+    steps within 100,000 frames (it balances the whole episode by 60,000-80,000)."""
+    cfg = compose_config(
+        "algo=trpo",
+        "env=inverted_pendulum",
+        "total_frames=100000",
+        "logger=none",
+        "eval.interval_frames=50000",
+        "algo.num_workers=1",
+    )
+    train(cfg, tmp_path)
+    evals = read_metrics(tmp_path)["eval/return"]
+    assert evals[0][1] < 100 and evals[-1][1] >= 500, evals
 
 
 @pytest.mark.slow
-def test_beta_actor_critic_improves_pendulum(tmp_path):
-    start, final = [], []
-    for seed in SEEDS:
-        cfg = compose_config(
-            f"seed={seed}", f"total_frames={BUDGET}", "logger=none", "eval.interval_frames=50000"
-        )
-        train(cfg, tmp_path / f"s{seed}")
-        evals = read_metrics(tmp_path / f"s{seed}")["eval/return"]
-        assert evals[0][0] == 0
-        start.append(evals[0][1])
-        final.append(np.mean([v for _, v in evals[-2:]]))  # the last two evaluations
-    gain = np.mean(final) - np.mean(start)
-    assert gain > MARGIN, f"untrained {np.mean(start):.0f}, trained {np.mean(final):.0f}"
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_actor_critic_reaches_the_mountaincar_goal(tmp_path, seed):
+    """The Beta actor-critic with its tuned defaults drives up the hill: a deterministic return
+    of at least 80 (the goal's +100 less the action cost) at the default budget."""
+    cfg = compose_config("env=mountaincar", f"seed={seed}", "logger=none")
+    train(cfg, tmp_path)
+    evals = read_metrics(tmp_path)["eval/return"]
+    assert np.mean([v for _, v in evals[-3:]]) >= 80, evals
 
 
 @pytest.mark.slow

@@ -65,6 +65,25 @@ def test_gaussian_head_units_and_sigma_modes():
     )
 
 
+@pytest.mark.parametrize("sigma", ["softplus", "tanh"])
+@pytest.mark.parametrize("ratio", [0.05, 0.5, 0.8])
+def test_gaussian_head_sigma_init_sets_the_initial_sigma_and_keeps_the_gradient(sigma, ratio):
+    center, half = torch.tensor([0.0, 1.0]), torch.tensor([2.0, 0.5])
+    x = torch.zeros(1, 4, requires_grad=True)
+    _, scale = GaussianHead(center, half, sigma, sigma_init=ratio)(x)
+    torch.testing.assert_close(scale, ratio * half[None], rtol=1e-5, atol=1e-7)
+    scale.sum().backward()
+    assert (x.grad[:, 2:] > 0).all()  # σ still follows the network's output
+
+
+def test_gaussian_head_sigma_init_out_of_reach_is_a_one_line_error():
+    half = torch.tensor([1.0])
+    with pytest.raises(ConfigError, match=r"dist.sigma_init=1.0: must be in \(0.0001, 1\)"):
+        GaussianHead(torch.zeros(1), half, "tanh", sigma_init=1.0)
+    with pytest.raises(ConfigError, match=r"dist.sigma_init=0: must be > 0"):
+        GaussianHead(torch.zeros(1), half, "softplus", sigma_init=0)
+
+
 def test_deterministic_mode_uses_the_mean():
     actor = make_actor(nn.Linear(5, 6), spec(3), "beta")
     td = obs()

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from beta_rl.loggers import read_metrics
-from beta_rl.report import bootstrap_ci, find_runs, iqm, report
+from beta_rl.report import bootstrap_ci, export_curves, final_return, find_runs, iqm, report
 from tests.conftest import run_cli
 
 
@@ -42,17 +42,29 @@ def test_sweep_then_report_agrees_with_the_runs(tmp_path):
     assert png.stat().st_size > 5000 and md.read_text() in out.stdout
     table = md.read_text()
     for label, dirs in groups["pendulum"].items():
-        finals = np.array([read_metrics(d)["eval/return"][-1][1] for d in dirs])
-        assert f"| pendulum | {label} | 2 | {finals.mean():.1f} ± {finals.std():.1f} |" in table
+        finals = np.array(
+            [np.mean([v for _, v in read_metrics(d)["eval/return"][-3:]]) for d in dirs]
+        )
+        assert final_return(dirs[0]) == finals[0]
+        row = f"| pendulum | {label} | 2 | {finals.mean():.1f} ± {finals.std():.1f} | "
+        assert row in table and f"{row}{finals.mean():.1f} [" in table
+        assert "— (n = 2)" in table  # no IQM of 2 runs
     # Beta against Gaussian (final means), and the threshold column.
     beta, gauss = (
-        np.mean([read_metrics(d)["eval/return"][-1][1] for d in groups["pendulum"][k]])
+        np.mean([final_return(d) for d in groups["pendulum"][k]])
         for k in ("dist=beta", "dist=gaussian")
     )
     # Pendulum's returns are negative: a ratio would read backwards, so only the difference.
     assert f"| pendulum | — | — | {beta - gauss:+.1f} |" in table
+    curves = export_curves(sweep, tmp_path / "curves.csv").read_text().splitlines()
+    assert curves[0] == "algo,env,dist,seed,frames,value"
+    n_evals = sum(
+        len(read_metrics(d)["eval/return"]) for runs in groups["pendulum"].values() for d in runs
+    )
+    assert len(curves) == 1 + n_evals
+    assert any(row.startswith("ac,pendulum,gaussian[clip=env;sigma=softplus],1,") for row in curves)
     _, md = report(sweep, threshold=-1e9)
-    assert "frames to -1e+09" in md.read_text() and "| 0 |" in md.read_text()
+    assert "frames to -1e+09" in md.read_text() and "| 0 | 2/2, 0 |" in md.read_text()
 
 
 def test_iqm_and_bootstrap_interval():

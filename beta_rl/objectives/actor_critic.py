@@ -58,8 +58,8 @@ class ActorCriticLoss(A2CLoss):
             params=self._cached_detach_critic_network_params,
             target_params=self.target_critic_network_params,
         )
-        out = super().forward(tensordict)
         advantage = tensordict.get(self.tensor_keys.advantage).detach()
+        out = super().forward(tensordict)
         out.set("advantage_mean", advantage.mean())
         out.set("advantage_abs", advantage.abs().mean())
         return out

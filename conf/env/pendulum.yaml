@@ -2,5 +2,5 @@
 # (torque in [-2, 2]).
 name: pendulum
 id: Pendulum-v1
-total_frames: 400000  # default budget (the default job: under 5 minutes on 2 CPU cores)
+total_frames: 200000  # default budget (the §4.1 actor-critic: about 40 s on one core)
 trpo_frames_per_batch: 5000  # TRPO frames per batch (this project's choice)

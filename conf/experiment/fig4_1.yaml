@@ -1,8 +1,11 @@
 # @package _global_
 # Figure 4.1 (thesis §4.1): the simple actor-critic (400 RBF features, 1-step TD) with the Beta and
-# the Gaussian policy on MountainCarContinuous and Pendulum; 2 tasks × 2 dists × 3 seeds.
-#   beta-rl -m +experiment=fig4_1                          # the full grid (12 jobs)
-#   beta-rl -m +experiment=fig4_1 experiment.scale=quick   # the same grid as a smoke test (minutes)
+# the Gaussian policy (clipping approach 1) on MountainCarContinuous and Pendulum, each with the
+# settings its tuning protocol chose (+experiment=fig4_1_tune; conf/tuned/); 2 tasks × 2 dists ×
+# 10 seeds (0–9, apart from the selection seeds 100–102).
+#   beta-rl -m hydra/launcher=joblib +experiment=fig4_1                     # the full grid (40 jobs)
+#   beta-rl -m +experiment=fig4_1 experiment.scale=quick                    # a smoke test (minutes)
+#   beta-rl-report runs/sweeps/fig4_1_full/<time> --threshold -400          # Pendulum's target
 defaults:
   - override /algo: ac
 
@@ -10,13 +13,19 @@ experiment:
   name: fig4_1
   scale: full                  # full | quick
   frames:                      # total_frames of each job, per scale
-    full: ${env.total_frames}  # 400,000 (this project's budget; the thesis gives none)
+    full: ${env.total_frames}  # 200,000 (this project's budget; the thesis gives none)
     quick: 2000
   eval_every:                  # eval.interval_frames, per scale
     full: 10000
     quick: 1000
+  # Fixed before the runs: the metric is the final return (the mean of the last 3 evaluations);
+  # a run counts as reaching its task when an evaluation is at or above the threshold.
+  thresholds:
+    pendulum: -400
+    mountaincar: 80
 
 total_frames: ${experiment.frames.${experiment.scale}}
+resume: auto  # rerun with the same hydra.sweep.dir=... to continue a stopped sweep
 eval:
   interval_frames: ${experiment.eval_every.${experiment.scale}}
 
@@ -27,4 +36,4 @@ hydra:
     params:
       env: mountaincar,pendulum
       dist: beta,gaussian
-      seed: 0,1,2
+      seed: 0,1,2,3,4,5,6,7,8,9

@@ -1,0 +1,38 @@
+# @package _global_
+# The tuning protocol behind Figure 4.1 (thesis §4.1): one grid, budget and selection rule for the
+# Beta policy and its Gaussian baseline (clipping approach 1), per task. Selection seeds 100–102,
+# apart from the reported seeds 0–9 (+experiment=fig4_1). Rule: the highest mean over the three
+# seeds of the final return (the mean of the last 3 evaluations). The Gaussian gets its σ choices
+# of §4 on top (σ² by softplus, or σ in [1e-4, h] by tanh) and two initial σ (0.5·h, 0.8·h):
+# 4 times Beta's grid. The winners are the conf/tuned/ac_<env>_<dist>.yaml defaults.
+#   beta-rl -m hydra/launcher=joblib +experiment=fig4_1_tune        # 300 jobs
+#   beta-rl-report --tuning runs/sweeps/fig4_1_tune_full/<time>      # the grid's table and winners
+defaults:
+  - override /algo: ac
+  - override /logger: csv
+
+experiment:
+  name: fig4_1_tune
+  scale: full                  # full | quick
+  frames:                      # total_frames of each job, per scale
+    full: ${env.total_frames}  # the budget of the reported runs (200,000)
+    quick: 2000
+  eval_every:                  # the rule reads the last 3: 160,000, 180,000, 200,000 frames
+    full: 20000
+    quick: 1000
+
+total_frames: ${experiment.frames.${experiment.scale}}
+resume: auto  # rerun with the same hydra.sweep.dir=... to continue a stopped sweep
+eval:
+  interval_frames: ${experiment.eval_every.${experiment.scale}}
+
+hydra:
+  sweep:
+    dir: runs/sweeps/${experiment.name}_${experiment.scale}/${now:%Y-%m-%d_%H-%M-%S}
+  sweeper:
+    params:
+      env: pendulum,mountaincar
+      +fig4_1_variant: beta,gaussian_softplus_050,gaussian_softplus_080,gaussian_tanh_050,gaussian_tanh_080
+      algo.lr_actor: 0.001,0.003,0.01,0.03,0.1
+      algo.lr_critic: 0.3,1.0
+      seed: 100,101,102
