@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # Extra arguments for `make run`, e.g. `make run ARGS="dist=gaussian env=mountaincar"`.
 ARGS   ?=
 
-.PHONY: install install-dev install-cluster run test test-all lint format clean
+.PHONY: install install-dev install-cluster run test test-all test-cluster lint format clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -39,7 +39,14 @@ test: install-dev
 	$(BIN)/python -m pytest -q -n auto
 
 test-all: install-dev
-	$(BIN)/python -m pytest -q -n auto -m "slow or not slow"
+	$(BIN)/python -m pytest -q -n auto -m "slow or not slow or slurm"
+
+# A one-node SLURM cluster on this machine (as root: installs slurm-wlm and munge), the sweep
+# test against it (tests/test_slurm.py: 4 jobs, one requeued mid-run), then the cluster stopped.
+test-cluster: install-dev install-cluster
+	tests/cluster/slurm-up.sh
+	$(BIN)/python -m pytest -q -m slurm tests/test_slurm.py; status=$$?; \
+		tests/cluster/slurm-down.sh; exit $$status
 
 lint: install-dev
 	$(BIN)/ruff check .

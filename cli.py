@@ -8,7 +8,10 @@ Usage::
     beta-rl --cfg job                         # print the composed config
 
 User errors (a bad value, an unknown option) print one line and exit with code 2; a run that
-diverges (a NaN or inf in a loss, gradient or parameter) stops with one line and exit code 3. In a multirun,
+diverges (a NaN or inf in a loss, gradient or parameter) stops with one line and exit code 3. Ctrl-C
+(SIGINT) or SIGTERM stops a run at the end of its iteration, with a checkpoint there, one line
+(``beta-rl: stopped by SIGTERM at 123,456 frames; resume with resume=auto hydra.run.dir=...``) and
+exit code 130 or 143; a second Ctrl-C stops at once (exit code 130). In a multirun,
 a job that fails (a bad value in one combination, a crash) is reported in one line, its traceback
 written to ``<run_dir>/FAILED``, and the sweep goes on; the command then exits with code 1 and a
 line naming the failed jobs.
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import re
+import signal
 import sys
 import traceback
 from importlib import resources
@@ -29,7 +33,7 @@ from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from beta_rl.errors import ConfigError, TrainingDiverged
+from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 
 CONFIG_PACKAGE = "beta_rl.conf"
 _GROUP_OVERRIDE = re.compile(r"^[+~]?([a-z_]+)=([A-Za-z0-9_.,\-]*)$")
@@ -149,6 +153,24 @@ def run(cfg: DictConfig) -> float:
             _fail(str(err))
         _job_failed(err)
         return float("nan")
+    except Stopped as err:
+        print(f"beta-rl: {err}", file=sys.stderr)
+        # Free the trainer's frames now (collector, envs, networks) rather than at interpreter
+        # exit, where their finalizers wait on queue threads for seconds.
+        err.__traceback__ = None
+        if multirun and err.signum not in (signal.SIGINT, signal.SIGTERM):
+            err.hand_over()  # submitit's SIGUSR2 (time limit): it requeues the job and exits,
+            _job_failed(err)  # or it returns: the job is not requeued, a failed job
+            return float("nan")
+        # Exit without a result: a sweep stops here, and a SLURM job requeued by SIGTERM
+        # (preemption, scontrol requeue) leaves no result for submitit to take as its last.
+        sys.exit(err.exit_code)
+    except KeyboardInterrupt:  # a second Ctrl-C (GracefulStop), or one before training began
+        print(
+            "beta-rl: interrupted at once; resume=auto continues from the last checkpoint",
+            file=sys.stderr,
+        )
+        sys.exit(128 + signal.SIGINT)
     except TrainingDiverged as err:
         if not multirun:
             print(f"beta-rl: error: {err}", file=sys.stderr)

@@ -1,8 +1,13 @@
-"""User-facing errors: the CLI prints them as one line and exits with code 2."""
+"""User-facing errors: the CLI prints them as one line and exits with code 2 (a bad value), 3 (a
+diverged run) or 128 + the signal (a run stopped by a signal, :class:`Stopped`)."""
 
 from __future__ import annotations
 
-__all__ = ["ConfigError", "TrainingDiverged"]
+import contextlib
+import signal as _signal
+from pathlib import Path
+
+__all__ = ["ConfigError", "Stopped", "TrainingDiverged"]
 
 
 class ConfigError(ValueError):
@@ -16,3 +21,44 @@ class TrainingDiverged(RuntimeError):
     """A NaN or inf in a loss, gradient or parameter: the run stops before the bad update is
     applied or checkpointed. The message names the iteration, the value and the last good
     checkpoint, which stays intact; ``cli.py`` prints it as one line (exit code 3)."""
+
+
+class Stopped(Exception):
+    """A run stopped by SIGINT or SIGTERM (or the cluster's preemption signal) after writing its
+    checkpoint at ``frames``: ``cli.py`` prints the message as one line and exits with
+    :attr:`exit_code`, 128 + the signal number (130 for SIGINT, 143 for SIGTERM), as a shell
+    reports a process a signal ended.
+
+    Args:
+        signum: the signal that asked the run to stop.
+        frames: the frames trained, the checkpoint's frame count (and the last logged
+            ``train/frames``).
+        run_dir: the run directory, where ``resume=auto`` finds the checkpoint.
+        previous: the handler the signal had before training (a cluster job's own, e.g.
+            submitit's requeue on SIGUSR2), called by :meth:`hand_over`.
+    """
+
+    def __init__(self, signum: int, frames: int, run_dir: str | Path, previous=None) -> None:
+        self.signum, self.frames, self.run_dir, self.previous = (
+            signum,
+            frames,
+            Path(run_dir),
+            previous,
+        )
+        super().__init__(
+            f"stopped by {_signal.Signals(signum).name} at {frames:,} frames; resume with "
+            f"resume=auto hydra.run.dir={self.run_dir}"
+        )
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + int(self.signum)
+
+    def hand_over(self) -> None:
+        """Call the handler the signal had before training, if it was a Python function (under
+        submitit on SLURM: its SIGUSR2 handler requeues the job and exits, or returns after
+        saying why it does not requeue). Exceptions it raises (submitit's "not requeued") are
+        swallowed; ``SystemExit`` goes through."""
+        if callable(self.previous) and self.previous is not _signal.default_int_handler:
+            with contextlib.suppress(Exception):
+                self.previous(self.signum, None)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import random
 import re
 import sys
@@ -21,6 +22,7 @@ from beta_rl.errors import ConfigError
 from beta_rl.loggers import LOGGERS, RunLogger, check_logger
 from beta_rl.models import MODELS
 from beta_rl.policies import ALL_DISTS, CLIP_MODES, SIGMA_MODES, action_bounds
+from beta_rl.trainers.common import GracefulStop
 
 __all__ = ["preflight", "resolve_device", "train", "validate"]
 
@@ -205,6 +207,14 @@ def preflight(cfg: DictConfig, run_dir: str | Path | None = None) -> dict[str, A
     return state
 
 
+def _requeued(run_dir: Path) -> bool:
+    """Whether this is a SLURM job that was requeued (preempted, ``scontrol requeue``, or
+    requeued by submitit at its time limit) after its first start wrote ``run_dir``'s
+    checkpoint: ``SLURM_RESTART_COUNT`` counts the restarts."""
+    restarts = os.environ.get("SLURM_RESTART_COUNT", "")
+    return restarts.isdigit() and int(restarts) > 0 and (run_dir / "checkpoints" / LAST).is_file()
+
+
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     """Train one configuration and write its metrics, learning curve and summary to ``run_dir``.
 
@@ -213,6 +223,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         ``run_dir``.
     """
     run_dir = Path(run_dir)
+    if _requeued(run_dir):  # a requeued SLURM job continues from its own last checkpoint
+        cfg.resume = "auto"
     auto = cfg.get("resume") == "auto"
     state = preflight(cfg, run_dir)
     device = resolve_device(cfg.device)
@@ -237,10 +249,14 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         resume_state=state.get("logger") if state else None,
     )
     start = time.perf_counter()
-    try:
-        result = trainer(cfg, device, logger, run_dir, state)
-    finally:
-        logger.close()
+    # SIGINT/SIGTERM (and submitit's SIGUSR2) stop the loop at the end of an iteration, with a
+    # checkpoint there; the loggers are flushed and closed (wandb's offline run finished) before
+    # Stopped reaches cli.py.
+    with GracefulStop() as stop:
+        try:
+            result = trainer(cfg, device, logger, run_dir, state, stop)
+        finally:
+            logger.close()
     from beta_rl.report import plot_learning_curve
 
     plot_learning_curve(run_dir, title=name)

@@ -40,6 +40,7 @@ from beta_rl.models import Networks, RunningNorm
 from beta_rl.objectives.acer import ACERLoss
 from beta_rl.policies import action_bounds, head_size
 from beta_rl.trainers.common import (
+    GracefulStop,
     Progress,
     actor_from_config,
     check_rendering,
@@ -133,10 +134,16 @@ def make_loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
 
 
 def train(
-    cfg: DictConfig, device: torch.device, logger, run_dir: Path, resume: dict | None = None
+    cfg: DictConfig,
+    device: torch.device,
+    logger,
+    run_dir: Path,
+    resume: dict | None = None,
+    stop: GracefulStop | None = None,
 ) -> dict[str, float]:
     """Train ACER (from the checkpoint ``resume``, loaded, if given); returns the final
-    evaluation return and the frame count.
+    evaluation return and the frame count. On a ``stop`` signal the iteration under way is
+    finished, logged and checkpointed, then :class:`~beta_rl.errors.Stopped` is raised.
 
     The learner runs with one intra-op thread (TorchRL's ``MultiSyncCollector`` already sets
     that when the workers fill the cores; this covers a one-worker run): a one-segment update
@@ -145,13 +152,18 @@ def train(
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _train(cfg, device, logger, run_dir, resume)
+        return _train(cfg, device, logger, run_dir, resume, stop or GracefulStop())
     finally:
         torch.set_num_threads(threads)
 
 
 def _train(
-    cfg: DictConfig, device: torch.device, logger, run_dir: Path, resume: dict | None
+    cfg: DictConfig,
+    device: torch.device,
+    logger,
+    run_dir: Path,
+    resume: dict | None,
+    stop: GracefulStop,
 ) -> dict[str, float]:
     algo = cfg.algo
     seed = int(cfg.seed)
@@ -266,12 +278,14 @@ def _train(
         logger.log({"eval/return": last_eval}, 0)
     window = _Window()
     t_collect = time.perf_counter()
+    stopping = False
     try:
         for batch in collector:
             t_update = time.perf_counter()
             batch = batch.reshape(-1, batch.shape[-1])  # [envs, time]: one segment per copy
             iteration += 1
             frames += batch.numel()
+            stopping = stop.requested and frames < total  # read once: log, checkpoint, stop
             data = batch.select(*keys).to(device)
             buffer.extend(data)
             before = window.updates
@@ -289,7 +303,7 @@ def _train(
             window.lengths += ep["lengths"].tolist()
             window.iterations += 1
             progress.update(batch.numel())
-            if iteration % log_every == 0 or frames >= total:
+            if iteration % log_every == 0 or frames >= total or stopping:
                 n, elapsed = window.iterations, now - window.t0
                 metrics = {
                     "train/frames": frames,
@@ -312,13 +326,17 @@ def _train(
                 last_eval = evaluate(eval_env, actor, horizon)
                 logger.log({"eval/return": last_eval}, frames)
                 progress.set_eval(last_eval)
-            if iteration % ckpt_every == 0 or frames >= total:
+            if iteration % ckpt_every == 0 or frames >= total or stopping:
                 checkpoint()
+            if stopping:
+                break
             t_collect = time.perf_counter()
     finally:
         progress.close()
         collector.shutdown()
         eval_env.close()
+    if stopping:
+        raise stop.stopped(frames, run_dir)
     if cfg.eval.video:
         record_video(cfg.env, actor, Path(run_dir) / "eval.gif", horizon, seed + 20_000)
     return {"final_return": last_eval, "frames": frames}

@@ -32,6 +32,7 @@ from beta_rl.models import RBFFeatures, linear_readout
 from beta_rl.objectives import ActorCriticLoss
 from beta_rl.policies import head_size
 from beta_rl.trainers.common import (
+    GracefulStop,
     Progress,
     actor_from_config,
     check_rendering,
@@ -70,10 +71,17 @@ def build(cfg: DictConfig, action_spec, obs_samples: torch.Tensor):
 
 
 def train(
-    cfg: DictConfig, device: torch.device, logger, run_dir: Path, resume: dict | None = None
+    cfg: DictConfig,
+    device: torch.device,
+    logger,
+    run_dir: Path,
+    resume: dict | None = None,
+    stop: GracefulStop | None = None,
 ) -> dict[str, float]:
     """Train the §4.1 actor-critic (from the checkpoint ``resume``, loaded, if given); returns
-    the final evaluation return and the frame count."""
+    the final evaluation return and the frame count. On a ``stop`` signal the step under way
+    is finished, logged and checkpointed, then :class:`~beta_rl.errors.Stopped` is raised."""
+    stop = stop or GracefulStop()
     algo = cfg.algo
     num_envs = int(algo.num_envs)
     if cfg.eval.video:
@@ -132,11 +140,13 @@ def train(
         last_eval = evaluate(eval_env, actor, horizon)  # the untrained policy: the curves' start
         logger.log({"eval/return": last_eval}, 0)
     finished: list = []
+    stopping = False
     t0, frames0 = time.perf_counter(), frames
     try:
         for it, batch in enumerate(collector, start=iteration + 1):
             iteration = it
             frames += batch.numel()
+            stopping = stop.requested and it < last  # read once: log, checkpoint, stop
             loss_td = loss_module(batch)
             loss = loss_td["loss_objective"] + loss_td["loss_entropy"] + loss_td["loss_critic"]
             optim.zero_grad(set_to_none=True)
@@ -144,7 +154,7 @@ def train(
             ensure_finite({"loss": loss.detach()}, iteration=it, checkpoint=ckpt_path)
             optim.step()
             finished.append(episode_metrics(batch))
-            if it % log_every == 0 or it == last:
+            if it % log_every == 0 or it == last or stopping:
                 now = time.perf_counter()
                 metrics = {
                     "train/frames": frames,
@@ -167,10 +177,15 @@ def train(
                 progress.set_eval(last_eval)
                 checkpoint()
             progress.update(batch.numel())
+            if stopping:  # GracefulStop: a checkpoint at this step, then Stopped below
+                checkpoint()
+                break
     finally:  # also on an error, so that the bar does not print after its message
         progress.close()
         collector.shutdown()
         eval_env.close()
+    if stopping:
+        raise stop.stopped(frames, run_dir)
     if cfg.eval.video:
         record_video(cfg.env, actor, Path(run_dir) / "eval.gif", horizon, int(cfg.seed) + 20_000)
     return {"final_return": last_eval, "frames": frames}

@@ -1,12 +1,17 @@
-"""Pieces every training loop shares: progress bar, episode statistics, deterministic evaluation."""
+"""Pieces every training loop shares: progress bar, episode statistics, deterministic evaluation,
+the graceful stop on SIGINT/SIGTERM."""
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 import warnings
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import imageio.v2 as imageio
@@ -20,10 +25,11 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from beta_rl.envs import env_kwargs, make_env
-from beta_rl.errors import ConfigError, TrainingDiverged
+from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 from beta_rl.policies import DEFAULT_COMPONENTS, make_actor, param_keys
 
 __all__ = [
+    "GracefulStop",
     "Progress",
     "actor_from_config",
     "check_rendering",
@@ -36,6 +42,122 @@ __all__ = [
     "policy_metrics",
     "record_video",
 ]
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def cluster_signal() -> signal.Signals | None:
+    """The signal submitit asks SLURM for before a job's time limit (``--signal``; SIGUSR2
+    unless ``SUBMITIT_PREEMPT_SIGNAL`` names another, as submitit reads it)."""
+    return getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"), None)
+
+
+def _worker_signals() -> tuple[int, ...]:
+    """What collector workers ignore: SIGINT, SIGTERM and SLURM's ``--signal``, which SLURM
+    sends to every process of the job step (its default action would end a worker)."""
+    usr = cluster_signal()
+    return STOP_SIGNALS if usr is None or usr in STOP_SIGNALS else (*STOP_SIGNALS, usr)
+
+
+class GracefulStop:
+    """SIGINT (Ctrl-C) and SIGTERM (``kill``, SLURM's preemption, requeue, ``scancel`` and time
+    limit) ask training to stop at the end of the current iteration, instead of killing it.
+
+    Used as a context manager around a trainer (:func:`beta_rl.train.train`): it installs its
+    handler for the duration and restores the previous ones after. A handler only records the
+    signal; each loop reads :attr:`requested` once per iteration and, when set, logs and writes
+    its checkpoint at that point, shuts its collector down and raises :meth:`stopped`
+    (:class:`~beta_rl.errors.Stopped`), which ``cli.py`` reports in one line with exit code
+    128 + the signal. A second Ctrl-C stops at once (``KeyboardInterrupt``, the collector still
+    shut down by the loop's ``finally``); a repeated SIGTERM changes nothing (SLURM's ``srun``
+    forwards the one the job step already got).
+
+    Under submitit (``hydra/launcher=slurm``) the job's preemption signal (SIGUSR2, sent
+    ``hydra.launcher.signal_delay_s`` before the time limit) is taken over too when submitit
+    has a handler for it: the run checkpoints first, then :meth:`Stopped.hand_over` gives the
+    signal to submitit's handler, which requeues the job. Outside the main thread (where Python
+    cannot set signal handlers) this is a no-op and :attr:`requested` stays false.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}  # the handlers before __enter__, restored on exit
+        self._installed = False
+
+    @property
+    def requested(self) -> bool:
+        """Whether a stop signal has arrived."""
+        return self.signum is not None
+
+    def __enter__(self) -> GracefulStop:
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        signals = list(STOP_SIGNALS)
+        usr = cluster_signal()
+        if usr is not None and usr not in signals and callable(signal.getsignal(usr)):
+            signals.append(usr)  # submitit's checkpoint-and-requeue handler: ours first
+        for signum in signals:
+            self._previous[signum] = signal.signal(signum, self._handle)
+        self._installed = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._installed:
+            for signum, handler in self._previous.items():
+                signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+            self._installed = False
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.signum is not None:
+            if signum == signal.SIGINT:  # a second Ctrl-C: stop at once
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                raise KeyboardInterrupt
+            return
+        self.signum = signum
+        again = "; Ctrl-C again to stop at once" if signum == signal.SIGINT else ""
+        # os.write, not print: the handler may run while the progress bar writes to stderr.
+        os.write(
+            2,
+            f"\nbeta-rl: {signal.Signals(signum).name} received: stopping after this iteration "
+            f"(checkpoint, then exit){again}\n".encode(),
+        )
+
+    def stopped(self, frames: int, run_dir: str | Path) -> Stopped:
+        """The :class:`~beta_rl.errors.Stopped` error for a run stopped at ``frames``."""
+        assert self.signum is not None, "no stop signal arrived"
+        return Stopped(self.signum, frames, run_dir, self._previous.get(self.signum))
+
+
+@contextmanager
+def _signals_blocked():
+    """Block the stop signals (:func:`_worker_signals`) in this thread while collector workers
+    start: the processes it starts inherit the mask (through fork and exec), so a Ctrl-C during
+    their start-up (imports, env construction) does not kill them, nor multiprocessing's
+    resource tracker started with them; a signal sent meanwhile to this process stays pending
+    and reaches :class:`GracefulStop` once unblocked."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _worker_signals())
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _worker_env(env_cfg: DictConfig, num_envs: int, seed: int, learner: int) -> EnvBase:
+    """:func:`~beta_rl.envs.make_env` for a collector worker process, which ignores SIGINT,
+    SIGTERM and SLURM's ``--signal`` (:func:`_worker_signals`): Ctrl-C reaches the whole process
+    group and SLURM signals every process of the job step, but the learner decides the stop and
+    shuts the workers down (a worker that died first would take the learner down with it).
+    ``learner`` is the learner's pid: in that process nothing is changed."""
+    if os.getpid() != learner:
+        ignored = _worker_signals()
+        for signum in ignored:
+            signal.signal(signum, signal.SIG_IGN)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, ignored)  # ignored now, not pending
+    return make_env(env_cfg, num_envs, seed)
 
 
 class Progress:
@@ -147,10 +269,14 @@ def make_collector(
 
     Batches come as ``[workers, envs_per_worker, time]`` (``[envs_per_worker, time]`` for one
     worker); worker w's copies are seeded from ``seed + 1000·(w + 1)``. Call
-    ``update_policy_weights_()`` after each update to push the weights to the workers.
+    ``update_policy_weights_()`` after each update to push the weights to the workers. The
+    workers ignore SIGINT and SIGTERM (:func:`_worker_env`): the learner's
+    :class:`GracefulStop` decides the stop, and ``shutdown()`` ends them.
     """
+    learner = os.getpid()
     factories = [
-        partial(make_env, env_cfg, envs_per_worker, seed + 1000 * (w + 1)) for w in range(workers)
+        partial(_worker_env, env_cfg, envs_per_worker, seed + 1000 * (w + 1), learner)
+        for w in range(workers)
     ]
     common = dict(
         frames_per_batch=frames_per_batch,
@@ -164,9 +290,10 @@ def make_collector(
     # synchronous collector's workers are idle while the learner updates. TorchRL 0.15 warns
     # unless this is said explicitly (its default becomes a private copy per worker in 0.16).
     sync = SharedMemWeightSyncScheme(atomic=False)
-    return MultiSyncCollector(
-        factories, policy, cat_results="stack", weight_sync_schemes={"policy": sync}, **common
-    )
+    with _signals_blocked():  # the workers start with SIGINT/SIGTERM blocked, then ignore them
+        return MultiSyncCollector(
+            factories, policy, cat_results="stack", weight_sync_schemes={"policy": sync}, **common
+        )
 
 
 def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:

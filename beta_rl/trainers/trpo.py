@@ -28,6 +28,7 @@ from beta_rl.models import Networks
 from beta_rl.objectives.trpo import TRPOLoss
 from beta_rl.policies import head_size
 from beta_rl.trainers.common import (
+    GracefulStop,
     Progress,
     actor_from_config,
     check_rendering,
@@ -61,10 +62,17 @@ def build(cfg: DictConfig, observation_spec, action_spec):
 
 
 def train(
-    cfg: DictConfig, device: torch.device, logger, run_dir: Path, resume: dict | None = None
+    cfg: DictConfig,
+    device: torch.device,
+    logger,
+    run_dir: Path,
+    resume: dict | None = None,
+    stop: GracefulStop | None = None,
 ) -> dict[str, float]:
     """Train TRPO (from the checkpoint ``resume``, loaded, if given); returns the final
-    evaluation return and the frame count."""
+    evaluation return and the frame count. On a ``stop`` signal the iteration under way is
+    finished and checkpointed, then :class:`~beta_rl.errors.Stopped` is raised."""
+    stop = stop or GracefulStop()
     algo = cfg.algo
     seed = int(cfg.seed)
     workers, per_worker = num_workers(algo.num_workers), int(algo.envs_per_worker)
@@ -136,12 +144,14 @@ def train(
         last_eval = evaluate(eval_env, actor, horizon)
         logger.log({"eval/return": last_eval}, 0)
     t_collect = time.perf_counter()
+    stopping = False
     try:
         for batch in collector:
             t_update = time.perf_counter()
             batch = batch.reshape(-1, batch.shape[-1]).to(device)  # [envs, time]
             iteration += 1
             frames += batch.numel()
+            stopping = stop.requested and frames < total  # read once: log, checkpoint, stop
             loss.compute_advantage(batch)
             flat = batch.reshape(-1)
             try:
@@ -186,13 +196,17 @@ def train(
                 last_eval = evaluate(eval_env, actor, horizon)
                 logger.log({"eval/return": last_eval}, frames)
                 progress.set_eval(last_eval)
-            if iteration % ckpt_every == 0 or frames >= total:
+            if iteration % ckpt_every == 0 or frames >= total or stopping:
                 checkpoint()
+            if stopping:
+                break
             t_collect = time.perf_counter()
     finally:
         progress.close()
         collector.shutdown()
         eval_env.close()
+    if stopping:
+        raise stop.stopped(frames, run_dir)
     if cfg.eval.video:
         record_video(cfg.env, actor, Path(run_dir) / "eval.gif", horizon, seed + 20_000)
     return {"final_return": last_eval, "frames": frames}
