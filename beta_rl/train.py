@@ -93,6 +93,12 @@ def validate(cfg: DictConfig) -> None:
     for key, allowed in (("clip", CLIP_MODES), ("sigma", SIGMA_MODES)):
         if cfg.dist.get(key) is not None and cfg.dist[key] not in allowed:
             raise ConfigError(f"dist.{key}={cfg.dist[key]}; allowed: {', '.join(allowed)}")
+    sigma_init = cfg.dist.get("sigma_init")
+    if sigma_init is not None:
+        high = 1.0 if cfg.dist.get("sigma") == "tanh" else float("inf")
+        _number(cfg, "dist.sigma_init", 0.0, high)
+        if sigma_init == high:
+            raise ConfigError(f"dist.sigma_init={sigma_init}: must be < 1 (σ/h) with sigma=tanh")
     if _get(cfg, "logger.backend") not in LOGGERS:
         raise ConfigError(f"logger.backend={cfg.logger.backend}; allowed: {', '.join(LOGGERS)}")
     algo = _get(cfg, "algo.name")
@@ -119,6 +125,7 @@ def validate(cfg: DictConfig) -> None:
         _number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
         _number(cfg, "algo.lr_actor", 0.0)
         _number(cfg, "algo.lr_critic", 0.0)
+        _number(cfg, "algo.max_grad_norm", 0.0)
         _integer(cfg, "algo.rbf.components", 1)
         _integer(cfg, "algo.rbf.samples", 2)
         bandwidths = _get(cfg, "algo.rbf.bandwidths")

@@ -122,8 +122,9 @@ def test_cli_smoke_runs_every_env_and_dist(tmp_path, grid):
             "eval/return",
         ):
             assert key in metrics, (run, key)
-        # 300 steps per copy: Pendulum's 200-step episodes end, MountainCar's 999-step ones do not.
-        assert ("train/episode_return" in metrics) == (cfg.env.name == "pendulum")
+        # 300 steps per copy: Pendulum's 200-step episodes end (MountainCar's end at the goal only).
+        if cfg.env.name == "pendulum":
+            assert "train/episode_return" in metrics
         assert ("policy/alpha" in metrics) == (cfg.dist.name == "beta")
         assert (run / "csv").is_dir()
         if len(grid) == 3:

@@ -3,7 +3,7 @@
 How updates are batched: the task runs as ``algo.num_envs`` copies in one process. Every
 collector step gathers one transition from each copy, and each such batch of ``num_envs``
 transitions gives one update: the mean of the per-transition 1-step TD actor-critic gradients
-(one Adam step for the actor and one for the critic, each with its own learning rate). With
+(one SGD step for the actor and one for the critic, each with its own learning rate). With
 ``num_envs=1`` this is the fully online actor-critic of §4.1; more copies average the same
 estimator over more states, which lowers its variance and amortizes the per-call overhead.
 
@@ -90,14 +90,24 @@ def train(
     eval_env = make_env(cfg.env, num_envs=int(cfg.eval.episodes), seed=int(cfg.seed) + 10_000)
     obs = observation_samples(env, int(algo.rbf.samples), int(cfg.seed))
     actor, critic = build(cfg, env.action_spec_unbatched, obs)
+    bounds = (env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high)
     actor, critic = actor.to(device), critic.to(device)
     loss_module = ActorCriticLoss(
-        actor, critic, gamma=float(algo.gamma), entropy_coeff=float(algo.entropy_coeff)
+        actor,
+        critic,
+        gamma=float(algo.gamma),
+        entropy_coeff=float(algo.entropy_coeff),
     )
-    optim = torch.optim.Adam(
+    # Plain SGD, as in the classical linear actor-critic: a step on V(s) is proportional to the
+    # TD error, so the semi-gradient TD(0) critic settles on values of any scale, and the actor's
+    # step shrinks with the critic's error. Adam's per-weight normalised steps kept the TD
+    # errors about 10x larger on Pendulum and drove the policy into a bound on some seeds.
+    actor_params, critic_params = list(actor.parameters()), list(critic.parameters())
+    max_grad_norm = float(algo.max_grad_norm)
+    optim = torch.optim.SGD(
         [
-            {"params": actor.parameters(), "lr": float(algo.lr_actor)},
-            {"params": critic.parameters(), "lr": float(algo.lr_critic)},
+            {"params": actor_params, "lr": float(algo.lr_actor)},
+            {"params": critic_params, "lr": float(algo.lr_critic)},
         ]
     )
     optimizers = {"optim": optim}
@@ -151,7 +161,11 @@ def train(
             loss = loss_td["loss_objective"] + loss_td["loss_entropy"] + loss_td["loss_critic"]
             optim.zero_grad(set_to_none=True)
             loss.backward()
-            ensure_finite({"loss": loss.detach()}, iteration=it, checkpoint=ckpt_path)
+            grad_norms = {
+                name: torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+                for name, params in (("actor", actor_params), ("critic", critic_params))
+            }
+            ensure_finite({"loss": loss.detach(), **grad_norms}, iteration=it, checkpoint=ckpt_path)
             optim.step()
             finished.append(episode_metrics(batch))
             if it % log_every == 0 or it == last or stopping:
@@ -164,7 +178,9 @@ def train(
                     "loss/entropy": loss_td["loss_entropy"].item(),
                     "policy/entropy": loss_td["entropy"].item(),
                     "policy/advantage_abs": loss_td["advantage_abs"].item(),
-                    **policy_metrics(batch, cfg.dist.name),
+                    "grad/actor_norm": grad_norms["actor"].item(),
+                    "grad/critic_norm": grad_norms["critic"].item(),
+                    **policy_metrics(batch, cfg.dist.name, bounds),
                 }
                 metrics.update(_merge(finished))
                 finished.clear()

@@ -202,6 +202,7 @@ def actor_from_config(
         sigma=dist_cfg.get("sigma", "softplus"),
         in_keys=in_keys,
         components=dist_cfg.get("components", DEFAULT_COMPONENTS),
+        sigma_init=dist_cfg.get("sigma_init"),
     )
 
 
@@ -305,10 +306,19 @@ def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:
     }
 
 
-def policy_metrics(batch: TensorDictBase, dist: str) -> dict[str, float]:
+def policy_metrics(
+    batch: TensorDictBase, dist: str, bounds: tuple[torch.Tensor, torch.Tensor] | None = None
+) -> dict[str, float]:
     """Batch means of the distribution parameters: α and β, or μ and σ; for a Beta mixture α and
     β over all components and ``policy/max_weight``, the mean weight of the heaviest component
-    (1/K: the components share the mass evenly; 1: one component has it all)."""
+    (1/K: the components share the mass evenly; 1: one component has it all). With the action
+    ``bounds`` (low, high), also ``policy/clipped``: the fraction of action entries at or beyond a
+    bound, i.e. those the environment clips (a Gaussian's), or a policy run into a bound."""
+    if bounds is not None:
+        low, high = (b.to(batch["action"].device) for b in bounds)
+        action = batch["action"]
+        clipped = {"policy/clipped": ((action <= low) | (action >= high)).float().mean().item()}
+        return {**policy_metrics(batch, dist), **clipped}
     if dist == "beta_mixture":
         logits, alpha, beta = (batch[k] for k in param_keys(dist))
         return {
