@@ -212,7 +212,7 @@ def report(
                     f"| {env} | {label.replace('dist=beta', '').strip() or '—'} | {ratio} "
                     f"| {b - g:+.1f} |"
                 )
-        ax.set_title(env)
+        ax.set_title(f"{env}: mean, band ± 1 std over seeds")
         ax.set_xlabel("environment frames")
         ax.set_ylabel(metric)
         ax.grid(alpha=0.3)

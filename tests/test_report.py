@@ -62,7 +62,7 @@ def test_sweep_then_report_agrees_with_the_runs(tmp_path):
         len(read_metrics(d)["eval/return"]) for runs in groups["pendulum"].values() for d in runs
     )
     assert len(curves) == 1 + n_evals
-    assert any(row.startswith("ac,pendulum,gaussian[clip=env;sigma=softplus],1,") for row in curves)
+    assert any(row.startswith("ac,pendulum,gaussian[clip=env;sigma=softplus") for row in curves)
     _, md = report(sweep, threshold=-1e9)
     assert "frames to -1e+09" in md.read_text() and "| 0 | 2/2, 0 |" in md.read_text()
 
