@@ -167,10 +167,18 @@ def tiny_loss(dist: str, num_samples: int = 5, seed: int = 0, **kwargs):
     return ACERLoss(actor, value, advantage, num_samples=num_samples, **kwargs), actor
 
 
-def segments(actor, batch: int = 4, steps: int = 6, seed: int = 0) -> TensorDict:
-    """Synthetic trajectory segments acted by ``actor`` (its statistics stored as μ)."""
+def segments(
+    actor,
+    batch: int = 4,
+    steps: int = 6,
+    seed: int = 0,
+    obs_loc: float = 0.0,
+    obs_scale: float = 1.0,
+) -> TensorDict:
+    """Synthetic trajectory segments acted by ``actor`` (its statistics stored as μ), with
+    observations ``obs_loc + obs_scale·N(0, 1)``."""
     g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(batch, steps, 3, generator=g)
+    obs = obs_scale * torch.randn(batch, steps, 3, generator=g) + obs_loc
     with torch.no_grad():
         td = actor(TensorDict({"observation": obs}, [batch, steps]))
     ends = torch.rand(batch, steps, 1, generator=g)

@@ -25,6 +25,7 @@ from beta_rl.objectives import acer, trpo
 from beta_rl.objectives.acer import ACERLoss, retrace_targets
 from beta_rl.objectives.trpo import TRPOLoss, mean_kl
 from beta_rl.policies import make_actor
+from tests.test_acer import segments
 
 # -- item 1: ACER's average policy and the observation statistics -------------------------------
 
@@ -54,21 +55,8 @@ def acer_loss(dist: str = "beta", seed: int = 0):
 
 
 def acer_segments(actor, batch: int = 4, steps: int = 6, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    obs = 3 * torch.randn(batch, steps, 3, generator=g) + 1
-    with torch.no_grad():
-        td = actor(TensorDict({"observation": obs}, [batch, steps]))
-    ends = torch.rand(batch, steps, 1, generator=g)
-    td["next"] = TensorDict(
-        {
-            "observation": torch.randn(batch, steps, 3, generator=g),
-            "reward": torch.randn(batch, steps, 1, generator=g),
-            "terminated": ends < 0.1,
-            "done": ends < 0.2,
-        },
-        [batch, steps],
-    )
-    return td
+    """tests/test_acer.py's segments, with observations away from 0 (so statistics move)."""
+    return segments(actor, batch, steps, seed, obs_loc=1.0, obs_scale=3.0)
 
 
 def test_acer_average_policy_reads_new_observation_statistics_at_once():
