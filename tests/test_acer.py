@@ -144,17 +144,26 @@ def test_truncation_with_bias_correction_is_unbiased():
     assert abs(truncated_only.item() - truth.item()) > 0.1  # the correction matters here
 
 
-def tiny_loss(dist: str, num_samples: int = 5, seed: int = 0, **kwargs):
+def tiny_loss(
+    dist: str,
+    num_samples: int = 5,
+    seed: int = 0,
+    sigma: str | None = None,
+    norm: RunningNorm | None = None,
+    **kwargs,
+):
+    """A small ACER loss whose actor, V and A share one RunningNorm (``norm``, if given), as the
+    trainer builds them; Gaussian-like dists take ``sigma`` (default tanh, §4.2)."""
     torch.manual_seed(seed)
     obs_dim, act_dim = 3, 2
     low, high = -torch.ones(act_dim), 2 * torch.ones(act_dim)
     spec = Bounded(low=low, high=high, shape=(act_dim,))
-    norm = RunningNorm(obs_dim)
+    norm = norm if norm is not None else RunningNorm(obs_dim)
     actor = make_actor(
         nn.Sequential(norm, nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 2 * act_dim)),
         spec,
         dist,
-        sigma="tanh" if dist != "beta" else "softplus",
+        sigma=sigma or ("tanh" if dist != "beta" else "softplus"),
     )
     value = ValueOperator(
         nn.Sequential(norm, nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 1)),

@@ -168,8 +168,10 @@ def check_resumed(run_dir: Path, args: list[str], budget: int, tmp_path: Path) -
 
 
 def test_sigint_stops_trpo_with_a_checkpoint_and_no_worker_left(tmp_path):
-    """TRPO with two collector workers, Ctrl-C mid-run (the resume: the slow tests below)."""
-    stop_run("trpo", signal.SIGINT, tmp_path)
+    """TRPO with two collector workers, Ctrl-C mid-run (the resume: the slow tests below).
+    ``stop_run`` checks the exit code, the line, the checkpoint and that no process is left."""
+    run_dir, _, frames = stop_run("trpo", signal.SIGINT, tmp_path)
+    assert frames > 0 and (run_dir / "checkpoints" / "last.pt").is_file()
 
 
 @pytest.mark.slow

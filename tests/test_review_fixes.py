@@ -11,7 +11,6 @@ import torch
 from numpy.polynomial.hermite_e import hermegauss
 from scipy import integrate, stats
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.distributions import kl_divergence
 from torch.nn import functional as F
@@ -20,38 +19,22 @@ from torchrl.modules import TanhNormal, TruncatedNormal, ValueOperator
 
 from beta_rl import distributions
 from beta_rl.distributions import ScaledBeta
-from beta_rl.models import ActionValueMLP, RunningNorm
+from beta_rl.models import RunningNorm
 from beta_rl.objectives import acer, trpo
-from beta_rl.objectives.acer import ACERLoss, retrace_targets
-from beta_rl.objectives.trpo import TRPOLoss, mean_kl
+from beta_rl.objectives.acer import retrace_targets
+from beta_rl.objectives.trpo import TRPOLoss
 from beta_rl.policies import make_actor
-from tests.test_acer import segments
+from tests.test_acer import segments, tiny_loss
+from tests.test_trpo import kl_hessian
 
 # -- item 1: ACER's average policy and the observation statistics -------------------------------
 
 
 def acer_loss(dist: str = "beta", seed: int = 0):
-    """A small ACER loss whose actor, V and A share one RunningNorm (as the trainer builds them)."""
-    torch.manual_seed(seed)
-    obs_dim, act_dim = 3, 2
-    low, high = -torch.ones(act_dim), 2 * torch.ones(act_dim)
-    spec = Bounded(low=low, high=high, shape=(act_dim,))
-    norm = RunningNorm(obs_dim)
-    actor = make_actor(
-        nn.Sequential(norm, nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 2 * act_dim)),
-        spec,
-        dist,
-        sigma="softplus",
-    )
-    value = ValueOperator(
-        nn.Sequential(norm, nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 1)),
-        in_keys=["observation"],
-    )
-    net = nn.Sequential(nn.Linear(obs_dim + act_dim, 16), nn.Tanh(), nn.Linear(16, 1))
-    advantage = TensorDictModule(
-        ActionValueMLP(norm, net, low, high), ["observation", "action"], ["advantage"]
-    )
-    return ACERLoss(actor, value, advantage), actor, norm
+    """tests/test_acer.py's small ACER loss (σ by softplus), with its shared RunningNorm."""
+    norm = RunningNorm(3)
+    loss, actor = tiny_loss(dist, seed=seed, sigma="softplus", norm=norm)
+    return loss, actor, norm
 
 
 def acer_segments(actor, batch: int = 4, steps: int = 6, seed: int = 0) -> TensorDict:
@@ -331,21 +314,7 @@ def trpo_kl_hessian(dist: str, batch: int, seed: int = 0) -> torch.Tensor:
     with torch.no_grad():
         td = actor(TensorDict({"observation": obs}, [batch]))
         fixed = actor.get_dist(td)
-    names = [n for n, _ in actor.named_parameters()]
-    params = [p for _, p in actor.named_parameters()]
-    theta = torch.cat([p.detach().reshape(-1) for p in params])
-
-    def kl_of(flat: torch.Tensor) -> torch.Tensor:
-        chunks, i = [], 0
-        for p in params:
-            chunks.append(flat[i : i + p.numel()].view_as(p))
-            i += p.numel()
-        out = torch.func.functional_call(
-            actor, dict(zip(names, chunks, strict=True)), (td.select("observation").clone(),)
-        )
-        return mean_kl(fixed, actor.build_dist_from_params(out), td["action"])
-
-    return torch.autograd.functional.hessian(kl_of, theta)
+    return kl_hessian(actor, fixed, td, list(actor.parameters()))
 
 
 def test_trpo_kl_hessian_of_the_truncated_normal_is_positive_semidefinite():

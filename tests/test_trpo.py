@@ -42,15 +42,9 @@ def tiny(dist: str, obs_dim: int = 3, act_dim: int = 2, batch: int = 256, seed: 
     return actor, critic, td
 
 
-@pytest.mark.parametrize("dist", ["beta", "gaussian", "beta_mixture"])
-def test_fisher_vector_product_is_the_kl_hessian(dist):
-    """For the mixture: the Hessian of its KL bound (what TRPO constrains)."""
-    actor, critic, td = tiny(dist, batch=32)
-    loss = TRPOLoss(actor, critic)
-    params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
-    with torch.no_grad(), loss._actor():
-        fixed = actor.get_dist(td)
-
+def kl_hessian(actor, fixed, td, params) -> torch.Tensor:
+    """The Hessian of TRPO's mean KL(fixed‖π_θ) on ``td`` in the actor's parameters ``params``
+    (in the order of ``actor.named_parameters()``), at their current values."""
     names = [n for n, _ in actor.named_parameters()]
 
     def kl_of(flat: torch.Tensor) -> torch.Tensor:
@@ -63,8 +57,20 @@ def test_fisher_vector_product_is_the_kl_hessian(dist):
         )
         return mean_kl(fixed, actor.build_dist_from_params(out), td["action"])
 
+    return torch.autograd.functional.hessian(kl_of, parameters_to_vector(params).detach())
+
+
+@pytest.mark.parametrize("dist", ["beta", "gaussian", "beta_mixture"])
+def test_fisher_vector_product_is_the_kl_hessian(dist):
+    """For the mixture: the Hessian of its KL bound (what TRPO constrains)."""
+    actor, critic, td = tiny(dist, batch=32)
+    loss = TRPOLoss(actor, critic)
+    params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    with torch.no_grad(), loss._actor():
+        fixed = actor.get_dist(td)
+
     theta = parameters_to_vector(params).detach()
-    hessian = torch.autograd.functional.hessian(kl_of, theta)
+    hessian = kl_hessian(actor, fixed, td, params)
     v = torch.randn_like(theta)
     damping = 0.1
     with loss._actor():

@@ -314,24 +314,25 @@ def policy_metrics(
     (1/K: the components share the mass evenly; 1: one component has it all). With the action
     ``bounds`` (low, high), also ``policy/clipped``: the fraction of action entries at or beyond a
     bound, i.e. those the environment clips (a Gaussian's), or a policy run into a bound."""
-    if bounds is not None:
-        low, high = (b.to(batch["action"].device) for b in bounds)
-        action = batch["action"]
-        clipped = {"policy/clipped": ((action <= low) | (action >= high)).float().mean().item()}
-        return {**policy_metrics(batch, dist), **clipped}
     if dist == "beta_mixture":
         logits, alpha, beta = (batch[k] for k in param_keys(dist))
-        return {
+        metrics = {
             "policy/alpha": alpha.mean().item(),
             "policy/beta": beta.mean().item(),
             "policy/max_weight": logits.softmax(-1).amax(-1).mean().item(),
         }
-    k1, k2 = param_keys(dist)
-    names = ("alpha", "beta") if dist == "beta" else ("mu", "sigma")
-    return {
-        f"policy/{names[0]}": batch[k1].mean().item(),
-        f"policy/{names[1]}": batch[k2].mean().item(),
-    }
+    else:
+        k1, k2 = param_keys(dist)
+        names = ("alpha", "beta") if dist == "beta" else ("mu", "sigma")
+        metrics = {
+            f"policy/{names[0]}": batch[k1].mean().item(),
+            f"policy/{names[1]}": batch[k2].mean().item(),
+        }
+    if bounds is not None:
+        action = batch["action"]
+        low, high = (b.to(action.device) for b in bounds)
+        metrics["policy/clipped"] = ((action <= low) | (action >= high)).float().mean().item()
+    return metrics
 
 
 @torch.no_grad()
