@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
+from matplotlib.ticker import EngFormatter
 from omegaconf import OmegaConf
 
 from beta_rl.loggers import read_metrics
@@ -59,6 +60,7 @@ def plot_learning_curve(run_dir: str | Path, title: str = "") -> Path:
             x, y = zip(*series[key], strict=True)
             ax.plot(x, y, label=label, **style)
     ax.set_xlabel("environment frames")
+    ax.xaxis.set_major_formatter(EngFormatter())  # 400k, not 400000
     ax.set_ylabel("episode return")
     ax.set_title(title)
     ax.grid(alpha=0.3)
@@ -214,6 +216,7 @@ def report(
                 )
         ax.set_title(f"{env}: mean, band ± 1 std over seeds")
         ax.set_xlabel("environment frames")
+        ax.xaxis.set_major_formatter(EngFormatter())
         ax.set_ylabel(metric)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

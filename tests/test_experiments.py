@@ -52,7 +52,9 @@ def test_presets_compose_validate_and_state_their_grid(name, scale):
     params = dict(preset.hydra.sweeper.params)
     for key, values in grid.items():
         assert params[key] == values
-    if scale == "full":
+    if scale == "full" and name == "fig4_1_tune":
+        assert cfg.total_frames == 200_000  # the selection budget, whatever the env's
+    elif scale == "full":
         assert cfg.total_frames == cfg.env.total_frames
     else:
         assert cfg.total_frames <= 2000

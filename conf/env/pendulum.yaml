@@ -2,5 +2,6 @@
 # (torque in [-2, 2]).
 name: pendulum
 id: Pendulum-v1
-total_frames: 200000  # default budget (the §4.1 actor-critic: about 40 s on one core)
+total_frames: 400000  # default budget: the §4.1 actor-critic ends ≥ −400 on seeds 0–9 at 400k
+                      # (at 200k one Beta seed was still on a plateau); about 70 s on one core
 trpo_frames_per_batch: 5000  # TRPO frames per batch (this project's choice)

@@ -13,7 +13,8 @@ experiment:
   name: fig4_1
   scale: full                  # full | quick
   frames:                      # total_frames of each job, per scale
-    full: ${env.total_frames}  # 200,000 (this project's budget; the thesis gives none)
+    full: ${env.total_frames}  # the env's budget: Pendulum 400,000, MountainCar 200,000 (the thesis
+                               # gives none)
     quick: 2000
   eval_every:                  # eval.interval_frames, per scale
     full: 10000

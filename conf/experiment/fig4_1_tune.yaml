@@ -15,7 +15,8 @@ experiment:
   name: fig4_1_tune
   scale: full                  # full | quick
   frames:                      # total_frames of each job, per scale
-    full: ${env.total_frames}  # the budget of the reported runs (200,000)
+    full: 200000               # the selection budget, both tasks (MountainCar's reported budget;
+                               # Pendulum's reported runs have 400,000)
     quick: 2000
   eval_every:                  # the rule reads the last 3: 160,000, 180,000, 200,000 frames
     full: 20000
