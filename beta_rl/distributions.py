@@ -38,6 +38,7 @@ __all__ = [
     "ScaledBeta",
     "analytic_entropy",
     "policy_entropy",
+    "policy_kl",
 ]
 
 #: The two clipping approaches of §3.2 (see :class:`BoundedNormal`).
@@ -642,3 +643,21 @@ def policy_entropy(dist: D.Distribution, *, seed: int | None = None) -> torch.Te
         else:
             log_prob = dist.log_prob(dist.rsample())
     return -log_prob
+
+
+def policy_kl(
+    p: D.Distribution, q: D.Distribution, samples: torch.Tensor | None = None
+) -> torch.Tensor:
+    """KL(p‖q) per state, for TRPO's trust region and ACER's average-policy constraint.
+
+    The analytic KL where ``torch.distributions`` has one registered (:class:`ScaledBeta`,
+    :class:`BoundedNormal`, TorchRL's ``TruncatedNormal``; :class:`BetaMixture`'s upper bound).
+    Else the Monte-Carlo estimate log p(x) − log q(x) over samples x of ``p``: ``samples`` when
+    given (TRPO's stored actions, which π_old drew), else one fresh ``p.sample()`` (detached), so
+    the estimate's gradient with respect to q's parameters is unbiased in either case.
+    """
+    try:
+        return D.kl_divergence(p, q)
+    except NotImplementedError:
+        x = p.sample() if samples is None else samples
+        return p.log_prob(x) - q.log_prob(x)

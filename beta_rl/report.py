@@ -373,8 +373,9 @@ def atv_rollouts(
     from torchrl.envs import ExplorationType, set_exploration_type
 
     from beta_rl.checkpoint import load_checkpoint
-    from beta_rl.envs import env_kwargs, make_env
+    from beta_rl.envs import env_kwargs
     from beta_rl.envs.offroad import GYM_ID
+    from beta_rl.trainers.loop import algorithm_class
 
     fig = Figure(figsize=(2.6 * episodes, 2.9 * len(run_dirs)), dpi=100)
     axes = fig.subplots(len(run_dirs), episodes, squeeze=False)
@@ -383,21 +384,9 @@ def atv_rollouts(
         cfg = OmegaConf.create(state["config"])
         if cfg.env.id != GYM_ID:
             raise KeyError(f"{run}: env.id={cfg.env.id}; --rollouts draws the off-road task only")
-        probe = make_env(cfg.env, num_envs=1, seed=0)
-        if cfg.algo.name == "acer":
-            from beta_rl.trainers.acer import build, make_loss
-
-            actor, value, advantage, _ = build(
-                cfg, probe.observation_spec, probe.action_spec_unbatched
-            )
-            loss = make_loss(cfg, actor, value, advantage)
-        else:
-            from beta_rl.objectives.trpo import TRPOLoss
-            from beta_rl.trainers.trpo import build
-
-            actor, critic, _ = build(cfg, probe.observation_spec, probe.action_spec_unbatched)
-            loss = TRPOLoss(actor, critic)
-        loss.load_state_dict(state["loss"])
+        algo = algorithm_class(cfg)(cfg, torch.device("cpu"))  # the run's networks
+        algo.loss.load_state_dict(state["loss"])
+        actor = algo.actor
         env = gym.make(GYM_ID, render_mode="rgb_array", **env_kwargs(cfg.env))
         for e, ax in enumerate(row):
             obs, _ = env.reset(seed=seed + e)

@@ -1,4 +1,5 @@
-"""Run one training job from a composed config: validate, seed, dispatch to a trainer, summarize."""
+"""Run one training job from a composed config: validate, seed, train (:mod:`beta_rl.trainers.loop`, the
+algorithm that ``algo._target_`` names), summarize."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ import random
 import re
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,77 +17,23 @@ from omegaconf import DictConfig
 
 from beta_rl.checkpoint import LAST, check_resumable, load_checkpoint
 from beta_rl.envs import make_env
-from beta_rl.envs.offroad import GYM_ID as OFFROAD_ID
 from beta_rl.errors import ConfigError
 from beta_rl.loggers import LOGGERS, RunLogger, check_logger
 from beta_rl.models import MODELS
 from beta_rl.policies import ALL_DISTS, CLIP_MODES, SIGMA_MODES, action_bounds
+from beta_rl.trainers import loop
+from beta_rl.trainers.checks import get, integer, number
 from beta_rl.trainers.common import GracefulStop
+from beta_rl.trainers.loop import algorithm_class
 
 __all__ = ["preflight", "resolve_device", "train", "validate"]
 
-ALGOS = ("ac", "trpo", "acer")
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
 
-def _trainer(name: str) -> Callable[..., dict[str, float]]:
-    if name == "ac":
-        from beta_rl.trainers.actor_critic import train as trainer
-
-        return trainer
-    if name == "trpo":
-        from beta_rl.trainers.trpo import train as trainer
-
-        return trainer
-    if name == "acer":
-        from beta_rl.trainers.acer import train as trainer
-
-        return trainer
-    raise ConfigError(f"algo.name={name}; allowed: {', '.join(ALGOS)}")
-
-
-def _get(cfg: DictConfig, key: str) -> Any:
-    node: Any = cfg
-    for part in key.split("."):
-        if not isinstance(node, DictConfig) or part not in node:
-            raise ConfigError(f"{key} is missing from the config")
-        node = node[part]
-    return node
-
-
-def _integer(cfg: DictConfig, key: str, minimum: int) -> int:
-    value = _get(cfg, key)
-    ok = isinstance(value, int) and not isinstance(value, bool)
-    if isinstance(value, float) and value.is_integer():
-        ok, value = True, int(value)
-    if not ok or value < minimum:
-        raise ConfigError(f"{key}={value}: must be an integer >= {minimum}")
-    return value
-
-
-def _number(cfg: DictConfig, key: str, low: float, high: float = float("inf"), *, open_low=True):
-    value = _get(cfg, key)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
-        raise ConfigError(f"{key}={value}: must be a number")
-    if (value <= low if open_low else value < low) or value > high:
-        bound = f"> {low}" if open_low else f">= {low}"
-        raise ConfigError(
-            f"{key}={value}: must be {bound}" + (f" and <= {high}" if high < float("inf") else "")
-        )
-    return float(value)
-
-
-def validate(cfg: DictConfig) -> None:
-    """Check every user-settable value a run depends on; raise a one-line ``ConfigError``."""
-    _integer(cfg, "seed", 0)
-    _integer(cfg, "total_frames", 1)
-    _integer(cfg, "log_interval_frames", 1)
-    _integer(cfg, "eval.interval_frames", 1)
-    _integer(cfg, "eval.episodes", 1)
-    device = _get(cfg, "device")
-    if not isinstance(device, str) or not _DEVICE.match(device):
-        raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
-    dist = _get(cfg, "dist.name")
+def validate_dist(cfg: DictConfig) -> None:
+    """The ``dist`` group: a known distribution and its options."""
+    dist = get(cfg, "dist.name")
     if dist not in ALL_DISTS:
         raise ConfigError(f"dist.name={dist}; allowed: {', '.join(ALL_DISTS)}")
     for key, allowed in (("clip", CLIP_MODES), ("sigma", SIGMA_MODES)):
@@ -96,75 +42,37 @@ def validate(cfg: DictConfig) -> None:
     sigma_init = cfg.dist.get("sigma_init")
     if sigma_init is not None:
         high = 1.0 if cfg.dist.get("sigma") == "tanh" else float("inf")
-        _number(cfg, "dist.sigma_init", 0.0, high)
+        number(cfg, "dist.sigma_init", 0.0, high)
         if sigma_init == high:
             raise ConfigError(f"dist.sigma_init={sigma_init}: must be < 1 (σ/h) with sigma=tanh")
-    if _get(cfg, "logger.backend") not in LOGGERS:
-        raise ConfigError(f"logger.backend={cfg.logger.backend}; allowed: {', '.join(LOGGERS)}")
-    algo = _get(cfg, "algo.name")
-    if algo not in ALGOS:
-        raise ConfigError(f"algo.name={algo}; allowed: {', '.join(ALGOS)}")
-    if _get(cfg, "model.name") not in MODELS:
-        raise ConfigError(f"model={cfg.model.name}; allowed: {', '.join(MODELS)}")
     if dist == "beta_mixture":
-        _integer(cfg, "dist.components", 1)
-        if algo == "acer":
-            raise ConfigError(
-                "algo=acer with dist=beta_mixture: ACER's trust region works on the gradients of "
-                "the exact KL with respect to the distribution statistics, and a Beta mixture has "
-                "only a bound on its KL; allowed with dist=beta_mixture: algo=ac, algo=trpo"
-            )
-    if algo == "ac" and _get(cfg, "env.id") == OFFROAD_ID:
-        raise ConfigError(
-            "algo=ac with env=atv: the §4.1 actor-critic uses RBF features of a state vector and "
-            "cannot read the local map; allowed with env=atv: algo=trpo, algo=acer"
-        )
-    if algo == "ac":
-        _integer(cfg, "algo.num_envs", 1)
-        _number(cfg, "algo.gamma", 0.0, 1.0)
-        _number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
-        _number(cfg, "algo.lr_actor", 0.0)
-        _number(cfg, "algo.lr_critic", 0.0)
-        _number(cfg, "algo.max_grad_norm", 0.0)
-        _integer(cfg, "algo.rbf.components", 1)
-        _integer(cfg, "algo.rbf.samples", 2)
-        bandwidths = _get(cfg, "algo.rbf.bandwidths")
-        if not bandwidths or any(
-            isinstance(b, bool) or not isinstance(b, (int, float)) or b <= 0 for b in bandwidths
-        ):
-            raise ConfigError(f"algo.rbf.bandwidths={list(bandwidths)}: must be positive numbers")
-    if algo in ("trpo", "acer"):
-        workers = _get(cfg, "algo.num_workers")
-        if workers != "auto":
-            _integer(cfg, "algo.num_workers", 1)
-        _integer(cfg, "algo.envs_per_worker", 1)
-        _number(cfg, "algo.gamma", 0.0, 1.0)
-        _number(cfg, "algo.lmbda", 0.0, 1.0, open_low=False)
-        _number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
-        _integer(cfg, "checkpoint.every_iterations", 1)
-    if algo == "acer":
-        _number(cfg, "replay_ratio", 0.0, open_low=False)
-        for key in ("segment_length", "segments_per_update", "buffer_frames", "sdn_samples"):
-            _integer(cfg, f"algo.{key}", 1)
-        _integer(cfg, "algo.replay_start_frames", 0)
-        for key in ("lr", "truncation", "delta", "max_grad_norm"):
-            _number(cfg, f"algo.{key}", 0.0)
-        _number(cfg, "algo.average_decay", 0.0, 1.0, open_low=False)
-        if not isinstance(_get(cfg, "algo.use_opc"), bool):
-            raise ConfigError(f"algo.use_opc={cfg.algo.use_opc}: must be true or false")
-    if algo == "trpo":
-        for key in ("frames_per_batch", "cg_iters", "max_backtracks"):
-            _integer(cfg, f"algo.{key}", 1)
-        for key in ("critic_epochs", "critic_minibatch"):
-            _integer(cfg, f"algo.{key}", 1)
-        for key in ("max_kl", "critic_lr", "cg_damping"):
-            _number(cfg, f"algo.{key}", 0.0)
-        _number(cfg, "algo.accept_ratio", 0.0, open_low=False)
+        integer(cfg, "dist.components", 1)
+
+
+def validate(cfg: DictConfig) -> None:
+    """Check every user-settable value a run depends on; raise a one-line ``ConfigError``. The
+    run's own keys are checked here, the distribution's by :func:`validate_dist` and the
+    algorithm's by its class (``algo._target_``'s ``validate``)."""
+    integer(cfg, "seed", 0)
+    integer(cfg, "total_frames", 1)
+    integer(cfg, "log_interval_frames", 1)
+    integer(cfg, "eval.interval_frames", 1)
+    integer(cfg, "eval.episodes", 1)
+    device = get(cfg, "device")
+    if not isinstance(device, str) or not _DEVICE.match(device):
+        raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
+    validate_dist(cfg)
+    if get(cfg, "logger.backend") not in LOGGERS:
+        raise ConfigError(f"logger.backend={cfg.logger.backend}; allowed: {', '.join(LOGGERS)}")
+    if get(cfg, "model.name") not in MODELS:
+        raise ConfigError(f"model={cfg.model.name}; allowed: {', '.join(MODELS)}")
+    algorithm_class(cfg).validate(cfg)
     resume = cfg.get("resume")
     if resume is not None and resume != "auto" and not Path(str(resume)).is_file():
         raise ConfigError(f"resume={resume}: no such checkpoint file; allowed: a path or auto")
-    _integer(cfg, "checkpoint.keep", 1)
-    _number(cfg, "checkpoint.replay_mb", 0.0, open_low=False)
+    integer(cfg, "checkpoint.interval_frames", 1)
+    integer(cfg, "checkpoint.keep", 1)
+    number(cfg, "checkpoint.replay_mb", 0.0, open_low=False)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -235,7 +143,6 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     auto = cfg.get("resume") == "auto"
     state = preflight(cfg, run_dir)
     device = resolve_device(cfg.device)
-    trainer = _trainer(cfg.algo.name)
     seed_everything(int(cfg.seed))
     name = f"{cfg.algo.name}-{cfg.dist.name}-{cfg.env.name}-s{cfg.seed}"
     if auto:  # the run directory's newest checkpoint, if there is one
@@ -261,7 +168,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     # Stopped reaches cli.py.
     with GracefulStop() as stop:
         try:
-            result = trainer(cfg, device, logger, run_dir, state, stop)
+            result = loop.train(cfg, device, logger, run_dir, state, stop)
         finally:
             logger.close()
     from beta_rl.report import plot_learning_curve

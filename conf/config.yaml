@@ -6,6 +6,10 @@ defaults:
   - env: pendulum     # pendulum | mountaincar | inverted_pendulum | inverted_double_pendulum |
                       # humanoid | hopper | halfcheetah | walker2d | ant | atv
   - logger: wandb     # wandb (offline) | csv | tensorboard | none
+  # Settings of one algorithm for one task or one distribution, if any: TRPO's batch per task
+  # (algo_env/trpo_<env>.yaml), ACER's Gaussian σ (algo_dist/acer_<dist>.yaml).
+  - optional algo_env: ${algo}_${env}
+  - optional algo_dist: ${algo}_${dist}
   # Per-(algo, env, dist) settings chosen by a tuning protocol (conf/tuned/README.md), if any;
   # command-line overrides still win.
   - optional tuned: ${algo}_${env}_${dist}
@@ -14,17 +18,17 @@ defaults:
 seed: 0                            # seeds torch, numpy, the environments and the RBF features
 total_frames: ${env.total_frames}  # environment steps to train for (the env's default budget)
 device: auto                       # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N
-log_interval_frames: 2000          # log training metrics every this many frames (ac, acer)
+log_interval_frames: 2000          # log training metrics every this many frames
 resume: null                       # a checkpoint to continue from, or auto: this run
                                    # directory's newest if any (set hydra.run.dir), else a fresh start
 replay_ratio: 4                    # acer: Poisson mean of off-policy updates per on-policy one
                                    # (0: on-policy ACER; the thesis: 8 on MuJoCo, 0.25/1/4 on ATV)
 
 checkpoint:
-  every_iterations: 10  # write <run_dir>/checkpoints/last.pt every this many iterations and at the end
-  keep: 2               # numbered checkpoints kept beside it (checkpoints/frames_<N>.pt)
-  replay_mb: 256        # acer: checkpoints hold the replay buffer while it is at most this many
-                        # MB (0: never; a resumed run without it refills the buffer first)
+  interval_frames: 10000  # write <run_dir>/checkpoints/last.pt every this many frames and at the end
+  keep: 2                 # numbered checkpoints kept beside it (checkpoints/frames_<N>.pt)
+  replay_mb: 256          # acer: checkpoints hold the replay buffer while it is at most this many
+                          # MB (0: never; a resumed run without it refills the buffer first)
 
 eval:
   interval_frames: 10000  # evaluate the deterministic policy (mean action) every this many frames

@@ -10,7 +10,8 @@ from torch.nn.utils import parameters_to_vector
 from torchrl.data import Bounded
 from torchrl.modules import ValueOperator
 
-from beta_rl.objectives.trpo import TRPOLoss, conjugate_gradient, fisher_vector_product, mean_kl
+from beta_rl.distributions import policy_kl
+from beta_rl.objectives.trpo import TRPOLoss, conjugate_gradient, fisher_vector_product
 from beta_rl.policies import head_size, make_actor
 
 
@@ -55,7 +56,7 @@ def kl_hessian(actor, fixed, td, params) -> torch.Tensor:
         out = torch.func.functional_call(
             actor, dict(zip(names, chunks, strict=True)), (td.select("observation").clone(),)
         )
-        return mean_kl(fixed, actor.build_dist_from_params(out), td["action"])
+        return policy_kl(fixed, actor.build_dist_from_params(out), td["action"]).mean()
 
     return torch.autograd.functional.hessian(kl_of, parameters_to_vector(params).detach())
 
@@ -75,7 +76,7 @@ def test_fisher_vector_product_is_the_kl_hessian(dist):
     damping = 0.1
     with loss._actor():
         fvp = fisher_vector_product(
-            lambda: mean_kl(fixed, actor.get_dist(td), td["action"]), params, damping=damping
+            lambda: policy_kl(fixed, actor.get_dist(td), td["action"]).mean(), params, damping=damping
         )
         got = fvp(v)
     torch.testing.assert_close(got, hessian @ v + damping * v, rtol=1e-4, atol=1e-6)

@@ -30,7 +30,7 @@ from tensordict.utils import NestedKey
 from torch import distributions as D
 from torchrl.objectives import LossModule
 
-from beta_rl.distributions import policy_entropy
+from beta_rl.distributions import policy_entropy, policy_kl
 
 __all__ = [
     "ACERLoss",
@@ -121,16 +121,6 @@ def truncated_importance_weights(
     f; the correction vanishes where ρ′ ≤ c.
     """
     return rho.clamp(max=truncation), (1.0 - truncation / rho_prime).clamp_min(0.0)
-
-
-def _kl(p: D.Distribution, q: D.Distribution) -> torch.Tensor:
-    """KL(p‖q) per sample: analytic where registered, else a one-sample estimate with x ~ p
-    (detached), whose gradient with respect to q's statistics is unbiased."""
-    try:
-        return D.kl_divergence(p, q)
-    except NotImplementedError:
-        x = p.sample()
-        return p.log_prob(x) - q.log_prob(x)
 
 
 class ACERLoss(LossModule):
@@ -379,7 +369,7 @@ class ACERLoss(LossModule):
         # k: the gradient of KL(π_avg‖π_φ) with respect to φ.
         with torch.no_grad():
             avg = self.actor_network.build_dist_from_params(self._stats(obs, average=True))
-        kl = _kl(avg, dist)
+        kl = policy_kl(avg, dist)
         k = torch.autograd.grad(kl.sum(), phi_leaves)
         g_flat, k_flat = torch.cat(g, -1), torch.cat(k, -1)
         z = trust_region_projection(g_flat, k_flat, self.delta)

@@ -2,10 +2,9 @@
 
 TorchRL has no TRPO, so this one is written here, after modular_rl's ``TrpoUpdater`` (the
 implementation the thesis used, §4.2). It works for every policy distribution of the project: the
-KL divergence comes from ``torch.distributions.kl_divergence`` where it is registered (ScaledBeta,
-BoundedNormal, TorchRL's TruncatedNormal, all in :mod:`beta_rl.distributions`; for BetaMixture a
-deterministic upper bound, see :class:`~beta_rl.distributions.BetaMixture`) and from a sample
-estimate with the stored actions otherwise (TanhNormal), never from a Gaussian-only formula. The
+KL divergence is :func:`~beta_rl.distributions.policy_kl`'s: analytic where registered (ScaledBeta,
+BoundedNormal, TorchRL's TruncatedNormal; for BetaMixture a deterministic upper bound), else a
+sample estimate on the stored actions (TanhNormal), never a Gaussian-only formula. The
 entropy bonus is :func:`~beta_rl.distributions.policy_entropy`'s (analytic, else a reparameterized
 estimate). π_old is rebuilt from however many parameter tensors the actor stores (two; three,
 logits, α and β, for the mixture).
@@ -30,7 +29,7 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, distance_loss
 from torchrl.objectives.value import GAE, TD0Estimator
 
-from beta_rl.distributions import analytic_entropy, policy_entropy
+from beta_rl.distributions import analytic_entropy, policy_entropy, policy_kl
 
 __all__ = ["TRPOLoss", "conjugate_gradient", "fisher_vector_product", "line_search"]
 
@@ -134,15 +133,6 @@ class PolicyStepInfo:
     accepted: bool
     cg_residual: float
     entropy: float
-
-
-def mean_kl(old: D.Distribution, new: D.Distribution, actions: torch.Tensor) -> torch.Tensor:
-    """Mean KL(old‖new): analytic where registered, else the sample estimate
-    E_old[log old(a) − log new(a)] on the stored actions (which are samples of ``old``)."""
-    try:
-        return D.kl_divergence(old, new).mean()
-    except NotImplementedError:
-        return (old.log_prob(actions) - new.log_prob(actions)).mean()
 
 
 class TRPOLoss(LossModule):
@@ -318,7 +308,7 @@ class TRPOLoss(LossModule):
             tensordict = self.compute_advantage(tensordict.copy())
         surrogate, dist = self._surrogate(tensordict)
         with torch.no_grad():
-            kl = mean_kl(self._old_dist(tensordict), dist, tensordict[self.tensor_keys.action])
+            kl = policy_kl(self._old_dist(tensordict), dist, tensordict[self.tensor_keys.action]).mean()
             entropy = policy_entropy(dist).mean()
         return TensorDict(
             {
@@ -356,7 +346,7 @@ class TRPOLoss(LossModule):
             raise FloatingPointError("TRPO: the surrogate's gradient is not finite")
 
         def kl_at_current() -> torch.Tensor:
-            return mean_kl(fixed, self._dist(tensordict), actions)
+            return policy_kl(fixed, self._dist(tensordict), actions).mean()
 
         fvp = fisher_vector_product(kl_at_current, params, damping=self.cg_damping)
         stepdir, residual = conjugate_gradient(fvp, g, iters=self.cg_iters)
@@ -372,7 +362,7 @@ class TRPOLoss(LossModule):
         def evaluate(candidate: torch.Tensor) -> tuple[float, float]:
             vector_to_parameters(candidate, params)
             new_surrogate, new_dist = self._surrogate(tensordict, seed)
-            return new_surrogate.item() - base, mean_kl(fixed, new_dist, actions).item()
+            return new_surrogate.item() - base, policy_kl(fixed, new_dist, actions).mean().item()
 
         new_theta, steps, accepted, improvement = line_search(
             evaluate,
@@ -385,5 +375,5 @@ class TRPOLoss(LossModule):
         )
         with torch.no_grad():
             vector_to_parameters(new_theta, params)
-            kl = mean_kl(old_stored, self._dist(tensordict), actions).item()
+            kl = policy_kl(old_stored, self._dist(tensordict), actions).mean().item()
         return PolicyStepInfo(kl, improvement, expected_improve, steps, accepted, residual, entropy)

@@ -21,12 +21,14 @@ from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+from torchrl.modules import ValueOperator
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from beta_rl.envs import env_kwargs, make_env
 from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
-from beta_rl.policies import DEFAULT_COMPONENTS, make_actor, param_keys
+from beta_rl.models import Networks
+from beta_rl.policies import DEFAULT_COMPONENTS, head_size, make_actor, param_keys
 
 __all__ = [
     "GracefulStop",
@@ -36,6 +38,7 @@ __all__ = [
     "diverged",
     "ensure_finite",
     "episode_metrics",
+    "mlp_actor_critic",
     "evaluate",
     "make_collector",
     "num_workers",
@@ -204,6 +207,27 @@ def actor_from_config(
         components=dist_cfg.get("components", DEFAULT_COMPONENTS),
         sigma_init=dist_cfg.get("sigma_init"),
     )
+
+
+def mlp_actor_critic(cfg: DictConfig, observation_spec, action_spec):
+    """TRPO's and ACER's actor and value network: observation encoders (``model``) sharing one
+    ``RunningNorm``, then tanh MLPs of ``algo.hidden`` (the policy's last layer scaled by 0.01, so
+    that it starts near its zero-output distribution).
+
+    Returns:
+        The :class:`~beta_rl.models.Networks` (for more networks and its ``norm``), the actor and
+        the value operator.
+    """
+    hidden = list(cfg.algo.hidden)
+    nets = Networks(cfg.model, observation_spec)
+    actor = actor_from_config(
+        cfg.dist,
+        nets.trunk(head_size(cfg.dist, action_spec.shape[-1]), hidden, out_scale=0.01),
+        action_spec,
+        nets.in_keys,
+    )
+    value = ValueOperator(nets.trunk(1, hidden), in_keys=nets.in_keys)
+    return nets, actor, value
 
 
 def ensure_finite(

@@ -3,6 +3,7 @@
 # natural gradient; plain SGD for both. See beta_rl/trainers/actor_critic.py for how updates are
 # batched.
 name: ac
+_target_: beta_rl.trainers.actor_critic.ActorCritic  # the trainer (beta_rl.trainers.loop.Algorithm)
 num_envs: 32          # copies of the task stepped together; one update per step of all copies
 gamma: 0.995          # discount (thesis §4, all tasks)
 entropy_coeff: 0.001  # entropy bonus weight (thesis §4, all tasks)

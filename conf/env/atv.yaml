@@ -8,7 +8,6 @@ defaults:
 name: atv
 id: beta_rl/OffRoad-v0
 total_frames: 500000          # default budget
-trpo_frames_per_batch: 5000   # TRPO frames per batch (50 full episodes; this project's choice)
 kwargs:                       # every constant of the task (beta_rl.envs.offroad.OffRoadSim)
   map: null                   # null: a new procedural map per episode | loop | crossing | forest |
                               # figure_eight (bundled) | a path to a .npy or grey-scale .png

@@ -2,4 +2,3 @@
 name: inverted_pendulum
 id: InvertedPendulum-v5
 total_frames: 1000000  # default budget
-trpo_frames_per_batch: 5000  # TRPO frames per batch (modular_rl TRPO battery)

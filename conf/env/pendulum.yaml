@@ -3,4 +3,3 @@
 name: pendulum
 id: Pendulum-v1
 total_frames: 200000  # default budget (the §4.1 actor-critic: about 40 s on one core)
-trpo_frames_per_batch: 5000  # TRPO frames per batch (this project's choice)

@@ -13,8 +13,9 @@ experiment:
     full: ${env.total_frames}  # 1,000,000 per job (Tianshou's TRPO benchmarks' budget)
     quick: 2000
   batch:                       # algo.frames_per_batch, per scale
-    full: ${oc.select:env.trpo_frames_per_batch,5000}  # 5,000 / 15,000 / 50,000 (modular_rl)
+    full: ${.tasks.${env.name}}  # modular_rl's battery, as conf/algo_env/trpo_<env>.yaml
     quick: 1000
+    tasks: {inverted_pendulum: 5000, inverted_double_pendulum: 15000, humanoid: 50000}
   eval_every:
     full: 50000
     quick: 1000
