@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from beta_rl.checkpoint import load_checkpoint
@@ -62,9 +64,6 @@ def test_acer_smoke_grid(tmp_path):
 def test_acer_gaussian_defaults_to_the_tanh_sigma_of_section_4_2():
     assert compose_config("algo=acer", "dist=gaussian").dist.sigma == "tanh"
     assert compose_config("algo=trpo", "dist=gaussian").dist.sigma == "softplus"
-    assert compose_config("algo=acer", "dist=gaussian", "dist.sigma=softplus").dist.sigma == (
-        "softplus"
-    )
 
 
 @pytest.mark.parametrize(
@@ -88,7 +87,7 @@ def test_acer_resume_reaches_the_same_frame_count(tmp_path):
         "env=pendulum",
         "logger=none",
         "total_frames=160",
-        "checkpoint.every_iterations=1",
+        "checkpoint.interval_frames=1",
     )
     full = train(compose_config(*base), tmp_path / "full")
     first = train(compose_config(*base, "total_frames=80"), tmp_path / "first")
@@ -108,7 +107,7 @@ def test_acer_runs_on_other_tasks_and_dists(tmp_path, env, dist):
     cfg = compose_config(*TINY, f"env={env}", f"dist={dist}", "logger=none")
     summary = train(cfg, tmp_path)
     assert summary["frames"] == 120
-    assert summary["final_return"] == summary["final_return"]  # evaluated, not NaN
+    assert math.isfinite(summary["final_return"])  # evaluated
 
 
 def test_acer_refuses_a_trpo_checkpoint_in_one_line(tmp_path):

@@ -68,7 +68,7 @@ def test_a_nan_stops_the_run_naming_the_iteration_and_the_last_good_checkpoint(t
         "env.id=NaNRewardPendulum-v0",
         "logger=csv",
         "eval.episodes=1",
-        "checkpoint.every_iterations=1",
+        "checkpoint.interval_frames=1",
         f"eval.interval_frames={EVAL_EVERY[algo]}",
     )
     with pytest.raises(TrainingDiverged, match=r"iteration \d+: .* is not finite") as err:
@@ -185,7 +185,7 @@ def test_a_run_killed_with_sigkill_resumes_to_its_budget(tmp_path, algo):
         "logger=csv",
         "eval.episodes=1",
         "eval.interval_frames=1000",
-        "checkpoint.every_iterations=1",
+        "checkpoint.interval_frames=1",
         "checkpoint.keep=2",
         "resume=auto",
         f"hydra.run.dir={run_dir}",

@@ -19,6 +19,7 @@ TINY = (
     "total_frames=128",
     "eval.episodes=1",
     "algo.critic_epochs=1",
+    "log_interval_frames=64",  # a log line per batch
 )
 MUJOCO = [
     "inverted_pendulum",
@@ -45,10 +46,10 @@ def test_trpo_smoke(tmp_path, env, dist):
 
 
 def test_trpo_resume_reaches_the_same_frame_count(tmp_path):
-    base = (*TINY, "env=pendulum", "total_frames=256", "checkpoint.every_iterations=1")
+    base = (*TINY, "env=pendulum", "total_frames=256", "checkpoint.interval_frames=1")
     full = train(compose_config(*base), tmp_path / "full")
     first = train(
-        compose_config(*base[:-2], "total_frames=128", "checkpoint.every_iterations=1"),
+        compose_config(*base[:-2], "total_frames=128", "checkpoint.interval_frames=1"),
         tmp_path / "a",
     )
     assert first["frames"] == 128
