@@ -651,7 +651,8 @@ def policy_kl(
     """KL(p‖q) per state, for TRPO's trust region and ACER's average-policy constraint.
 
     The analytic KL where ``torch.distributions`` has one registered (:class:`ScaledBeta`,
-    :class:`BoundedNormal`, TorchRL's ``TruncatedNormal``; :class:`BetaMixture`'s upper bound).
+    :class:`BoundedNormal`, TorchRL's ``TruncatedNormal``; TorchRL's ``TanhNormal``, through
+    torch's rule for transformed distributions; :class:`BetaMixture`'s upper bound).
     Else the Monte-Carlo estimate log p(x) − log q(x) over samples x of ``p``: ``samples`` when
     given (TRPO's stored actions, which π_old drew), else one fresh ``p.sample()`` (detached), so
     the estimate's gradient with respect to q's parameters is unbiased in either case.

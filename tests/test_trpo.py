@@ -76,7 +76,9 @@ def test_fisher_vector_product_is_the_kl_hessian(dist):
     damping = 0.1
     with loss._actor():
         fvp = fisher_vector_product(
-            lambda: policy_kl(fixed, actor.get_dist(td), td["action"]).mean(), params, damping=damping
+            lambda: policy_kl(fixed, actor.get_dist(td), td["action"]).mean(),
+            params,
+            damping=damping,
         )
         got = fvp(v)
     torch.testing.assert_close(got, hessian @ v + damping * v, rtol=1e-4, atol=1e-6)

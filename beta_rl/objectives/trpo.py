@@ -3,8 +3,8 @@
 TorchRL has no TRPO, so this one is written here, after modular_rl's ``TrpoUpdater`` (the
 implementation the thesis used, §4.2). It works for every policy distribution of the project: the
 KL divergence is :func:`~beta_rl.distributions.policy_kl`'s: analytic where registered (ScaledBeta,
-BoundedNormal, TorchRL's TruncatedNormal; for BetaMixture a deterministic upper bound), else a
-sample estimate on the stored actions (TanhNormal), never a Gaussian-only formula. The
+BoundedNormal, TorchRL's TruncatedNormal and TanhNormal; for BetaMixture a deterministic upper
+bound), else a sample estimate on the stored actions, never a Gaussian-only formula. The
 entropy bonus is :func:`~beta_rl.distributions.policy_entropy`'s (analytic, else a reparameterized
 estimate). π_old is rebuilt from however many parameter tensors the actor stores (two; three,
 logits, α and β, for the mixture).
@@ -308,7 +308,9 @@ class TRPOLoss(LossModule):
             tensordict = self.compute_advantage(tensordict.copy())
         surrogate, dist = self._surrogate(tensordict)
         with torch.no_grad():
-            kl = policy_kl(self._old_dist(tensordict), dist, tensordict[self.tensor_keys.action]).mean()
+            kl = policy_kl(
+                self._old_dist(tensordict), dist, tensordict[self.tensor_keys.action]
+            ).mean()
             entropy = policy_entropy(dist).mean()
         return TensorDict(
             {

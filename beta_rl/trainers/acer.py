@@ -135,7 +135,9 @@ class ACER(Algorithm):
         self.loss = make_loss(cfg, self.actor, value, advantage).to(device)
         self.average = SoftUpdate(self.loss, eps=float(algo.average_decay))
         loss = self.loss
-        self.actor_params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+        self.actor_params = [
+            p for p in loss.actor_network_params.values(True, True) if p.requires_grad
+        ]
         self.critic_params = [
             p
             for params in (loss.value_network_params, loss.advantage_network_params)

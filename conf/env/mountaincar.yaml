@@ -2,4 +2,4 @@
 # episodes, +100 at the goal, -0.1·a² per step; one action (force in [-1, 1]).
 name: mountaincar
 id: MountainCarContinuous-v0
-total_frames: 200000  # default budget (the §4.1 actor-critic: about 40 s on one core)
+total_frames: 200000  # default budget

@@ -2,4 +2,4 @@
 # (torque in [-2, 2]).
 name: pendulum
 id: Pendulum-v1
-total_frames: 200000  # default budget (the §4.1 actor-critic: about 40 s on one core)
+total_frames: 200000  # default budget

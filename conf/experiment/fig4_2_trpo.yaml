@@ -13,9 +13,12 @@ experiment:
     full: ${env.total_frames}  # 1,000,000 per job (Tianshou's TRPO benchmarks' budget)
     quick: 2000
   batch:                       # algo.frames_per_batch, per scale
-    full: ${.tasks.${env.name}}  # modular_rl's battery, as conf/algo_env/trpo_<env>.yaml
+    full: ${oc.select:experiment.batch.tasks.${env.name},5000}  # the figure's tasks, else 5,000
     quick: 1000
-    tasks: {inverted_pendulum: 5000, inverted_double_pendulum: 15000, humanoid: 50000}
+    tasks:  # modular_rl's battery, as in conf/algo_env/trpo_<env>.yaml
+      inverted_pendulum: 5000
+      inverted_double_pendulum: 15000
+      humanoid: 50000
   eval_every:
     full: 50000
     quick: 1000
