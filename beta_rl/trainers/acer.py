@@ -72,17 +72,14 @@ def update_observation_statistics(
 def make_loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
     """The ACER loss with the options of ``cfg.algo``."""
     algo = cfg.algo
+    names = ("gamma", "lmbda", "truncation", "delta", "entropy_coeff")
     return ACERLoss(
         actor,
         value,
         advantage,
-        gamma=float(algo.gamma),
-        lmbda=float(algo.lmbda),
-        truncation=float(algo.truncation),
-        delta=float(algo.delta),
         num_samples=int(algo.sdn_samples),
-        entropy_coeff=float(algo.entropy_coeff),
         use_opc=bool(algo.use_opc),
+        **{key: float(algo[key]) for key in names},
     )
 
 

@@ -33,18 +33,9 @@ def build(cfg: DictConfig, observation_spec, action_spec):
 def make_loss(cfg: DictConfig, actor, critic) -> TRPOLoss:
     """The TRPO loss with the options of ``cfg.algo``."""
     algo = cfg.algo
-    return TRPOLoss(
-        actor,
-        critic,
-        max_kl=float(algo.max_kl),
-        cg_iters=int(algo.cg_iters),
-        cg_damping=float(algo.cg_damping),
-        max_backtracks=int(algo.max_backtracks),
-        accept_ratio=float(algo.accept_ratio),
-        entropy_coeff=float(algo.entropy_coeff),
-        gamma=float(algo.gamma),
-        lmbda=float(algo.lmbda),
-    )
+    steps = {key: int(algo[key]) for key in ("cg_iters", "max_backtracks")}
+    names = ("max_kl", "cg_damping", "accept_ratio", "entropy_coeff", "gamma", "lmbda")
+    return TRPOLoss(actor, critic, **steps, **{key: float(algo[key]) for key in names})
 
 
 class TRPO(Algorithm):
