@@ -215,7 +215,7 @@ def test_a_second_ctrl_c_stops_at_once(tmp_path):
     and still shuts its workers down."""
     run_dir = tmp_path / "run"
     args = [*RUNS["trpo"], "algo.frames_per_batch=20000", "logger=csv"]
-    proc = start(args, run_dir, tmp_path)
+    proc = start([*args, "checkpoint.interval_frames=1000000"], run_dir, tmp_path)
     wait_for_first_iteration(proc, run_dir, timeout=240)
     below = descendants(proc.pid)
     os.killpg(proc.pid, signal.SIGINT)
@@ -226,7 +226,7 @@ def test_a_second_ctrl_c_stops_at_once(tmp_path):
     assert code == 130, stderr[-3000:]
     assert stderr.strip().splitlines()[-1].startswith("beta-rl: interrupted at once")
     assert "Traceback" not in stderr
-    assert not (run_dir / "checkpoints").exists()  # at once: no checkpoint at the stop (every 10)
+    assert not (run_dir / "checkpoints").exists()  # at once: no checkpoint at the stop
     deadline = time.time() + 15
     while time.time() < deadline and any(alive(p) for p in below):
         time.sleep(0.2)
