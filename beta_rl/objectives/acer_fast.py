@@ -1,0 +1,614 @@
+"""ACER's per-segment update as one function over plain tensors (issue 19, item 1).
+
+:class:`~beta_rl.objectives.acer.ACERLoss` is the reference: a TorchRL ``LossModule`` whose
+``forward`` reads and writes TensorDicts and calls its networks through ``TensorDictModule``s.
+On a one-segment batch (50 steps, 64-unit layers) almost all of an update's time is that
+per-call overhead, not arithmetic. :class:`ACERFastUpdate` computes the same losses and
+gradients (Wang et al. 2016, Algorithm 3; the docstrings of ``ACERLoss`` give the maths) from
+the same networks' parameters, and applies the optimizer step, gradient clipping and the average
+network's soft update, with fewer and larger calls:
+
+* the networks are called as the plain ``nn.Module``s inside the loss's ``TensorDictModule``s
+  (the same ``Parameter`` objects), on tensors;
+* V(s_t) and V(s_{t+1}) are one call on the concatenated observations; the advantage network
+  A(s, ·) is one call on the stacked actions [u₁..uₙ, a, a′] (its encoder runs once per state);
+* the average policy network is a copy of the policy's module whose tensors *are* the loss's
+  ``target_actor_network_params`` (no parameter swapping per call);
+* Q^ret and Q^opc are one Retrace evaluation over stacked traces;
+* g = ∇φ objective and k = ∇φ KL(π_avg‖π_φ) come from one ``autograd.grad`` call, each with its
+  own copy of the statistics φ as leaves (the two graphs share nothing, so the gradients are
+  those of two separate calls);
+* clipping, the soft update and the buffer sync are multi-tensor (``torch._foreach_*``) ops,
+  and the optimizer runs its multi-tensor implementation; the diagnostics come back in one
+  ``tolist``.
+
+The maths, including the order of the random draws (a′ ~ π, then the SDN's uᵢ ~ π, then the
+entropy's and the KL's sample estimates where a distribution has no closed form), are the
+reference's, so that with the same seed both give the same losses and gradients
+(``tests/test_acer_fast.py``). It serves every distribution ACER accepts (``beta``,
+``gaussian``, ``tanh_normal``, ``truncated_normal``): the distributions are built with the
+actor's own class and keyword arguments. A policy whose networks do not have the layout this
+module knows (one ``TensorDictModule`` producing the statistics, an advantage network reading
+the action last) falls back to the reference ``loss(batch)`` path (:attr:`ACERFastUpdate.fused`
+says which one runs).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
+from torch import distributions as D
+from torch import nn
+
+from beta_rl.distributions import BoundedNormal, ScaledBeta, policy_entropy
+from beta_rl.objectives.acer import (
+    ACERLoss,
+    _kl,
+    retrace_targets,
+    truncated_importance_weights,
+    trust_region_projection,
+)
+
+__all__ = ["ACERFastUpdate"]
+
+#: The diagnostics an update returns, in the order of today's trainer (``ACERLoss.out_keys``
+#: without ``loss_objective``, then the two gradient norms).
+METRICS = (
+    "loss_critic",
+    "policy_objective",
+    "kl_average",
+    "entropy",
+    "rho",
+    "rho_truncated",
+    "trust_region_active",
+    "q_retrace",
+    "grad_norm_actor",
+    "grad_norm_critic",
+)
+
+
+def _rebind(module: nn.Module, name: str, tensor: torch.Tensor) -> None:
+    """Make ``module.<name>`` the tensor ``tensor`` itself (a buffer: it is not trained)."""
+    prefix, _, leaf = name.rpartition(".")
+    owner = module.get_submodule(prefix) if prefix else module
+    owner._parameters.pop(leaf, None)
+    owner._buffers.pop(leaf, None)
+    owner.register_buffer(leaf, tensor)
+
+
+class _BetaKernel:
+    """:class:`~beta_rl.distributions.ScaledBeta`'s log-prob, entropy, KL and sampling over
+    plain tensors φ = (α, β), with their gradients with respect to φ in closed form (float64,
+    as the distribution computes them). ∂/∂α log f = log u − ψ(α) + ψ(α + β), the same with
+    log(1 − u) and ψ(β) for β; ∂H/∂α = (α + β − 2)·ψ′(α + β) − (α − 1)·ψ′(α); ∂/∂α_q
+    KL(p‖q) = ψ(α_q) − ψ(α_q + β_q) − ψ(α_p) + ψ(α_p + β_p) (and likewise for β)."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor) -> None:
+        self.low, self.high = low, high
+        self.scale = high - low
+        self.low64, self.scale64 = low.double(), self.scale.double()
+        self.log_scale64 = torch.log(self.scale64)
+
+    def _unit(self, value: torch.Tensor) -> torch.Tensor:
+        eps = torch.finfo(value.dtype).eps
+        return ((value.double() - self.low64) / self.scale64).clamp(eps, 1.0 - eps)
+
+    def log_prob(self, stats, value, grad: bool = False):
+        a, b = (s.double() for s in stats)
+        u = self._unit(value)
+        log_u, log_1mu = torch.log(u), torch.log(1.0 - u)
+        lg_ab = torch.lgamma(a + b)
+        log_f = (a - 1) * log_u + (b - 1) * log_1mu + lg_ab - (torch.lgamma(a) + torch.lgamma(b))
+        out = (log_f - self.log_scale64).sum(-1).to(value.dtype)
+        if not grad:
+            return out
+        psi_ab = torch.digamma(a + b)
+        return out, (log_u - torch.digamma(a) + psi_ab, log_1mu - torch.digamma(b) + psi_ab)
+
+    def entropy(self, stats):
+        a, b = (s.double() for s in stats)
+        a0 = a + b
+        h = (
+            torch.lgamma(a) + torch.lgamma(b) - torch.lgamma(a0)
+            - (2.0 - a0) * torch.digamma(a0)
+            - ((a - 1) * torch.digamma(a) + (b - 1) * torch.digamma(b))
+        )
+        out = (h + self.log_scale64).sum(-1).to(stats[0].dtype)
+        t0 = (a0 - 2.0) * torch.polygamma(1, a0)
+        return out, (t0 - (a - 1) * torch.polygamma(1, a), t0 - (b - 1) * torch.polygamma(1, b))
+
+    def kl(self, p_stats, q_stats):
+        ap, bp = (s.double() for s in p_stats)
+        aq, bq = (s.double() for s in q_stats)
+        sp, sq = ap + bp, aq + bq
+        psi_ap, psi_bp, psi_sp = torch.digamma(ap), torch.digamma(bp), torch.digamma(sp)
+        t1 = aq.lgamma() + bq.lgamma() + sp.lgamma()
+        t2 = ap.lgamma() + bp.lgamma() + sq.lgamma()
+        kl = t1 - t2 + (ap - aq) * psi_ap + (bp - bq) * psi_bp + (sq - sp) * psi_sp
+        out = kl.sum(-1).to(q_stats[0].dtype)
+        common = psi_sp - torch.digamma(sq)
+        return out, (torch.digamma(aq) - psi_ap + common, torch.digamma(bq) - psi_bp + common)
+
+    def sample(self, stats, shape=()):
+        a, b = stats
+        concentration = torch.stack([a, b], -1)
+        concentration = concentration.expand(*shape, *concentration.shape)
+        x = torch._sample_dirichlet(concentration).select(-1, 0)  # D.Beta.sample
+        return (self.low + self.scale * x).clamp(self.low, self.high)
+
+
+class _NormalKernel:
+    """:class:`~beta_rl.distributions.BoundedNormal` (both clipping modes) over plain tensors
+    φ = (μ, σ), with closed-form gradients: ∂/∂μ log π = (a − μ)/σ², ∂/∂σ log π =
+    (a − μ)²/σ³ − 1/σ; ∂H/∂σ = 1/σ; ∂/∂μ_q KL(p‖q) = (μ_q − μ_p)/σ_q², ∂/∂σ_q KL(p‖q) =
+    1/σ_q − (σ_p² + (μ_p − μ_q)²)/σ_q³ (torch's formulas, in float32 as the distribution)."""
+
+    _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor, clip: str) -> None:
+        self.low, self.high, self.clip = low, high, clip
+
+    def log_prob(self, stats, value, grad: bool = False):
+        loc, scale = stats
+        var = scale**2
+        diff = value - loc
+        out = (-(diff**2) / (2 * var) - scale.log() - self._LOG_SQRT_2PI).sum(-1)
+        if not grad:
+            return out
+        return out, (diff / var, diff**2 / (var * scale) - 1.0 / scale)
+
+    def entropy(self, stats):
+        loc, scale = stats
+        out = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(scale)).sum(-1)
+        return out, (torch.zeros_like(loc), 1.0 / scale)
+
+    def kl(self, p_stats, q_stats):
+        (mp, sp), (mq, sq) = p_stats, q_stats
+        var_ratio = (sp / sq).pow(2)
+        t1 = ((mp - mq) / sq).pow(2)
+        out = (0.5 * (var_ratio + t1 - 1 - var_ratio.log())).sum(-1)
+        vq = sq * sq
+        return out, ((mq - mp) / vq, 1.0 / sq - (sp * sp + (mp - mq) ** 2) / (vq * sq))
+
+    def sample(self, stats, shape=()):
+        loc, scale = stats
+        full = (*shape, *loc.shape)
+        x = torch.normal(loc.expand(full), scale.expand(full))  # D.Normal.sample
+        return x.clamp(self.low, self.high) if self.clip == "action" else x
+
+
+def _kernel(dist_class: type, kwargs: dict):
+    """The closed-form kernel of a distribution, or None (the generic autograd path)."""
+    if dist_class is ScaledBeta:
+        low, high = (torch.as_tensor(kwargs.get(k, d)) for k, d in (("low", 0.0), ("high", 1.0)))
+        return _BetaKernel(low.float(), high.float())
+    if dist_class is BoundedNormal:
+        low, high = (torch.as_tensor(kwargs.get(k, d)) for k, d in (("low", -1.0), ("high", 1.0)))
+        return _NormalKernel(low.float(), high.float(), kwargs.get("clip", "env"))
+    return None
+
+
+class ACERFastUpdate:
+    """One ACER update of a batch of segments ``[B, T]``: the losses of ``loss`` (an
+    :class:`~beta_rl.objectives.acer.ACERLoss`), their gradients, clipping, ``optimizer.step()``
+    and the average policy network's soft update, as the ACER trainer's ``update`` does them.
+
+    Args:
+        loss: the reference loss; its networks, parameters (the same tensors, not copies),
+            average network and hyper-parameters are used.
+        optimizer: the optimizer over the actor's and the critics' parameters (the trainer's).
+        average_decay: α of φ_avg ← α·φ_avg + (1 − α)·φ (``algo.average_decay``, the ``eps``
+            of the trainer's ``SoftUpdate``).
+        max_grad_norm: the gradient-norm bound, applied to the actor's and to the critics'
+            gradients apart (``algo.max_grad_norm``).
+        check: called with the losses and gradient norms (tensors) when one of them is not
+            finite, before the step; it should raise (the trainer's ``ensure_finite``). None:
+            raise ``FloatingPointError``.
+        fast_adam: for a plain ``torch.optim.Adam`` over the actor's then the critics'
+            parameters (the trainer's), run its update over one flat gradient, its state
+            tensors made views of flat buffers (:meth:`_adopt`, :meth:`_adam_step`); any other
+            optimizer (or False) runs ``optimizer.step()`` on ``.grad``.
+        use_kernels: compute log π, H, KL and their φ-gradients in closed form for
+            ``ScaledBeta`` and ``BoundedNormal`` (:attr:`kernel`); False, or any other
+            distribution: the distribution objects and ``autograd.grad``.
+    """
+
+    def __init__(
+        self,
+        loss: ACERLoss,
+        optimizer: torch.optim.Optimizer,
+        *,
+        average_decay: float = 0.995,
+        max_grad_norm: float = 40.0,
+        check: Callable[[dict[str, torch.Tensor]], None] | None = None,
+        use_kernels: bool = True,
+        fast_adam: bool = True,
+    ) -> None:
+        self.loss = loss
+        self.optimizer = optimizer
+        self.average_decay = float(average_decay)
+        self.max_grad_norm = float(max_grad_norm)
+        self.check = check
+        self.use_kernels = use_kernels
+        self.fast_adam = fast_adam
+        self._adam_params = None
+        self._flat = None
+        self.actor_params = [
+            p for p in loss.actor_network_params.values(True, True) if p.requires_grad
+        ]
+        self.critic_params = [
+            p
+            for params in (loss.value_network_params, loss.advantage_network_params)
+            for p in params.values(True, True)
+            if p.requires_grad
+        ]
+        self._actor_numel = sum(p.numel() for p in self.actor_params)
+        # The soft update's pairs: as SoftUpdate, every trained tensor of the actor; the
+        # buffers (the running observation statistics) are copied (sync_average_buffers).
+        source, target = loss.actor_network_params, loss.target_actor_network_params
+        self._avg_targets, self._avg_sources = [], []
+        for key, value in source.items(True, True):
+            if value.requires_grad:
+                self._avg_targets.append(target[key])
+                self._avg_sources.append(value)
+        self._buffer_targets = [target[k] for k in loss._buffer_keys]
+        self._buffer_sources = [source[k] for k in loss._buffer_keys]
+        self.fused = self._build()
+
+    # -- the networks as plain modules -----------------------------------------------------------
+    def _build(self) -> bool:
+        """Find the plain modules; False (the reference path) for a layout not known here."""
+        loss = self.loss
+        actor = loss.actor_network
+        dist_modules = [m for m in actor.modules() if isinstance(m, ProbabilisticTensorDictModule)]
+        stat_modules = [
+            m
+            for m in actor.modules()
+            if isinstance(m, TensorDictModule)
+            and not isinstance(m, ProbabilisticTensorDictModule)
+            and type(m.module) is not nn.ModuleList
+            and set(loss._stat_keys) <= set(m.out_keys)
+        ]
+        value, advantage = loss.value_network, loss.advantage_network
+        if (
+            len(dist_modules) != 1
+            or len(stat_modules) != 1
+            or list(stat_modules[0].in_keys) != list(actor.in_keys)
+            or not isinstance(value, TensorDictModule)
+            or not isinstance(advantage, TensorDictModule)
+            or list(value.out_keys) != [loss.tensor_keys.value]
+            or list(advantage.out_keys) != [loss.tensor_keys.advantage]
+            or advantage.in_keys[-1] != loss.tensor_keys.action
+            or list(advantage.in_keys[:-1]) != list(actor.in_keys)
+            or list(value.in_keys) != list(actor.in_keys)
+        ):
+            return False
+        dist_module, stat_module = dist_modules[0], stat_modules[0]
+        self._obs_keys = list(actor.in_keys)
+        self._policy = stat_module.module
+        out = list(stat_module.out_keys)
+        self._stat_index = [out.index(k) for k in loss._stat_keys]
+        self._dist_class = dist_module.distribution_class
+        self._dist_kwargs = dict(dist_module.distribution_kwargs or {})
+        self._dist_args = [k[-1] if isinstance(k, tuple) else k for k in dist_module.dist_keys]
+        self.kernel = _kernel(self._dist_class, self._dist_kwargs) if self.use_kernels else None
+        self._value = value.module
+        self._advantage = advantage.module
+        # The average policy: a copy of the policy's module holding the target tensors.
+        prefix = next(n for n, m in actor.named_modules() if m is self._policy) + "."
+        average = copy.deepcopy(self._policy)
+        target = loss.target_actor_network_params
+        for name, _ in [*self._policy.named_parameters(), *self._policy.named_buffers()]:
+            _rebind(average, name, target[tuple((prefix + name).split("."))])
+        self._average = average.requires_grad_(False)
+        return True
+
+    def _stats(self, module: nn.Module, obs: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        out = module(*obs)
+        return [out[i] for i in self._stat_index]
+
+    def _dist(self, stats: Sequence[torch.Tensor]) -> D.Distribution:
+        return self._dist_class(**dict(zip(self._dist_args, stats, strict=True)), **self._dist_kwargs)
+
+    # -- the loss --------------------------------------------------------------------------------
+    def losses(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """``ACERLoss.forward``'s outputs (``loss_objective`` and ``loss_critic`` with their
+        graphs, the diagnostics detached), computed over plain tensors."""
+        if not self.fused:
+            out = self.loss(batch)
+            return {k: out[k] for k in self.loss.out_keys}
+        loss, keys = self.loss, self.loss.tensor_keys
+        shape = batch.batch_size
+        n = loss.num_samples
+        obs = [batch.get(k) for k in self._obs_keys]
+        nxt = batch.get("next")
+        next_obs = [nxt.get(k) for k in self._obs_keys]
+        action = batch.get(keys.action)
+        dim = action.shape[-1]
+
+        stats = self._stats(self._policy, obs)
+        kern = self.kernel
+        if kern is not None:
+            phi_now = [x.detach() for x in stats]
+            with torch.no_grad():
+                log_pi, dlog_pi = kern.log_prob(phi_now, action, grad=True)
+                a_prime = kern.sample(phi_now)
+                log_pi_prime, dlog_pi_prime = kern.log_prob(phi_now, a_prime, grad=True)
+                behaviour = [batch.get(k) for k in loss._stat_keys]
+                rho = (log_pi - batch.get(keys.sample_log_prob)).exp()
+                rho_prime = (log_pi_prime - kern.log_prob(behaviour, a_prime)).exp()
+                samples = kern.sample(phi_now, (n,))
+        else:
+            leaves = [s.detach().requires_grad_(True) for s in stats]  # φ for g
+            dist = self._dist(leaves)
+            behaviour = self._dist([batch.get(k).detach() for k in loss._stat_keys])
+            log_pi = dist.log_prob(action)
+            with torch.no_grad():
+                a_prime = dist.sample()
+            log_pi_prime = dist.log_prob(a_prime)
+            with torch.no_grad():
+                rho = (log_pi - batch.get(keys.sample_log_prob).detach()).exp()
+                rho_prime = (log_pi_prime - behaviour.log_prob(a_prime)).exp()
+                samples = dist.sample((n,))
+        # V(s_t) and V(s_{t+1}) in one call; A(s, ·) of [u₁..uₙ, a, a′] in one call.
+        lead = shape[0]
+        both = [torch.cat([o, o2], 0) for o, o2 in zip(obs, next_obs, strict=True)]
+        values = self._value(*both).squeeze(-1)
+        value, next_value = values[:lead], values[lead:].detach()
+        actions = torch.cat([samples, action.unsqueeze(0), a_prime.unsqueeze(0)], 0)
+        adv = self._advantage(*obs, actions).squeeze(-1)
+        adv_mean = adv[:n].mean(0)
+        q_tilde = value + adv[n] - adv_mean
+        with torch.no_grad():
+            q_prime = value + adv[n + 1] - adv_mean
+            v = value.detach()
+            q_det = q_tilde.detach()
+            reward = nxt.get(keys.reward).reshape(shape)
+            terminated = nxt.get(keys.terminated).reshape(shape)
+            done = nxt.get(keys.done).reshape(shape)
+            traces = loss.lmbda * rho.pow(1.0 / dim).clamp(max=1.0)
+            if loss.use_opc:  # Q^ret and Q^opc (unit traces) in one evaluation
+                two = (2, *shape)
+                targets = retrace_targets(
+                    reward.expand(two),
+                    q_det.expand(two),
+                    v.expand(two),
+                    next_value.expand(two),
+                    torch.stack([traces, torch.ones_like(traces)]),
+                    terminated.expand(two),
+                    done.expand(two),
+                    gamma=loss.gamma,
+                )
+                q_ret, q_opc = targets[0], targets[1]
+            else:
+                args = (reward, q_det, v, next_value, traces, terminated, done)
+                q_ret = q_opc = retrace_targets(*args, gamma=loss.gamma)
+            weight, correction = truncated_importance_weights(rho, rho_prime, loss.truncation)
+
+        with torch.no_grad():
+            average_stats = self._stats(self._average, obs)
+        if kern is not None:
+            with torch.no_grad():
+                entropy, dentropy = kern.entropy(phi_now)
+                objective = (
+                    weight * log_pi * (q_opc - v)
+                    + correction * (q_prime - v) * log_pi_prime
+                    + loss.entropy_coeff * entropy
+                )
+                kl, dkl = kern.kl(average_stats, phi_now)
+                # g = Σ coefficient·∇φ(term), the coefficients those of the objective above.
+                c1 = (weight * (q_opc - v)).unsqueeze(-1).double()
+                c2 = (correction * (q_prime - v)).unsqueeze(-1).double()
+                dtype = phi_now[0].dtype
+                g_flat = torch.cat(
+                    [
+                        (c1 * d1 + c2 * d2 + loss.entropy_coeff * dh).to(dtype)
+                        for d1, d2, dh in zip(dlog_pi, dlog_pi_prime, dentropy, strict=True)
+                    ],
+                    -1,
+                )
+                k_flat = torch.cat([d.to(dtype) for d in dkl], -1)
+        else:
+            entropy = policy_entropy(dist)
+            objective = (
+                weight * log_pi * (q_opc - v)
+                + correction * (q_prime - v) * log_pi_prime
+                + loss.entropy_coeff * entropy
+            )
+            average = self._dist(average_stats)
+            k_leaves = [s.detach().requires_grad_(True) for s in stats]  # φ for k
+            kl = _kl(average, self._dist(k_leaves))
+            grads = torch.autograd.grad(objective.sum() + kl.sum(), [*leaves, *k_leaves])
+            m = len(leaves)
+            g_flat, k_flat = torch.cat(grads[:m], -1), torch.cat(grads[m:], -1)
+        z = trust_region_projection(g_flat, k_flat, loss.delta)
+        phi = torch.cat(stats, -1)
+        loss_objective = -(phi * z).sum(-1).mean()
+        value_target = rho.clamp(max=1.0) * (q_ret - q_det) + v
+        loss_critic = (
+            0.5 * (q_ret - q_tilde).pow(2).mean() + 0.5 * (value_target - value).pow(2).mean()
+        )
+        with torch.no_grad():
+            active = ((k_flat * g_flat).sum(-1) > loss.delta).float().mean()
+        return {
+            "loss_objective": loss_objective,
+            "loss_critic": loss_critic,
+            "policy_objective": objective.detach().mean(),
+            "kl_average": kl.detach().mean(),
+            "entropy": entropy.detach().mean(),
+            "rho": rho.mean(),
+            "rho_truncated": (rho > loss.truncation).float().mean(),
+            "trust_region_active": active,
+            "q_retrace": q_ret.mean(),
+        }
+
+    # -- the update ------------------------------------------------------------------------------
+    def __call__(self, batch: TensorDictBase) -> dict[str, float]:
+        """One update: losses, gradients, clipping (actor and critics apart), the finiteness
+        check, the optimizer step, the soft update and the buffer sync. Returns the trainer's
+        diagnostics (:data:`METRICS`) as floats."""
+        out = self.losses(batch)
+        total = out["loss_objective"] + out["loss_critic"]
+        params = self.actor_params + self.critic_params
+        adam = self._adam_group()
+        if adam is not None:
+            grads = torch.autograd.grad(total, params, allow_unused=True)
+            if any(g is None for g in grads):
+                adam = None  # a parameter without a gradient: Adam skips it; let Adam do it
+                for p, g in zip(params, grads, strict=True):
+                    p.grad = g
+        else:
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+        if adam is not None:  # one flat gradient: clipping and Adam are a few ops on it
+            flat = torch.cat([g.reshape(-1) for g in grads])
+            na = self._actor_numel
+            actor_norm, critic_norm = self._clip_flat(flat[:na]), self._clip_flat(flat[na:])
+        else:
+            na = len(self.actor_params)
+            grads = [p.grad for p in params]
+            actor_norm, critic_norm = self._clip(grads[:na], grads[na:])
+        values = torch.stack(
+            [out["loss_objective"].detach(), out["loss_critic"].detach(), actor_norm, critic_norm]
+        )
+        if not bool(torch.isfinite(values).all()):
+            names = ("loss_objective", "loss_critic", "grad_norm_actor", "grad_norm_critic")
+            named = dict(zip(names, values, strict=True))
+            if self.check is not None:
+                self.check(named)
+            raise FloatingPointError(f"ACER update: a non-finite value in {named}")
+        if adam is None:
+            self.optimizer.step()
+        else:
+            self._adam_step(adam, params, flat)
+        self.soft_update()
+        metrics = torch.stack([out[k].detach() for k in METRICS[:-2]] + [actor_norm, critic_norm])
+        return dict(zip(METRICS, metrics.tolist(), strict=True))
+
+    # -- Adam over flat buffers that are the optimizer's own state ------------------------------
+    def _adam_group(self) -> dict | None:
+        """The optimizer's one parameter group if it is a plain ``torch.optim.Adam`` over exactly
+        the actor's then the critics' parameters (the trainer's: no weight decay, amsgrad,
+        maximize, capturable, differentiable or fused; float lr and betas), else None:
+        ``optimizer.step()`` then runs as is."""
+        opt = self.optimizer
+        if not self.fast_adam or type(opt) is not torch.optim.Adam or len(opt.param_groups) != 1:
+            return None
+        group = opt.param_groups[0]
+        if (
+            group["weight_decay"] != 0
+            or group["amsgrad"]
+            or group["maximize"]
+            or group["capturable"]
+            or group["differentiable"]
+            or group["fused"]
+            or group.get("decoupled_weight_decay", False)
+            or not isinstance(group["lr"], float)
+            or any(isinstance(b, torch.Tensor) for b in group["betas"])
+        ):
+            return None
+        if self._adam_params is not group["params"]:
+            ours = self.actor_params + self.critic_params
+            if len(group["params"]) != len(ours) or any(
+                a is not b for a, b in zip(group["params"], ours, strict=True)
+            ):
+                return None
+            self._adam_params = group["params"]
+        return group
+
+    def _adopt(self, params: list) -> None:
+        """Make the optimizer's state tensors of ``params`` views into flat buffers (``step``,
+        ``exp_avg``, ``exp_avg_sq``), keeping their values (zeros where Adam has no state yet,
+        as Adam starts): the optimizer and its ``state_dict`` still hold them, and an update is
+        a few ops over the flat buffers. Re-run whenever the optimizer's state tensors were
+        replaced (``load_state_dict``)."""
+        state = self.optimizer.state
+        sizes = [p.numel() for p in params]
+        total, dtype = sum(sizes), params[0].dtype
+        steps = torch.zeros(len(params), dtype=torch.get_default_dtype())
+        m, v = torch.zeros(total, dtype=dtype), torch.zeros(total, dtype=dtype)
+        update = torch.empty(total, dtype=dtype)
+        self._m_views, self._v_views, self._u_views = [], [], []
+        offset = 0
+        for i, (p, size) in enumerate(zip(params, sizes, strict=True)):
+            st = state[p]
+            views = [buf[offset : offset + size].view_as(p) for buf in (m, v, update)]
+            if len(st):
+                views[0].copy_(st["exp_avg"])
+                views[1].copy_(st["exp_avg_sq"])
+                steps[i] = st["step"]
+            st["step"], st["exp_avg"], st["exp_avg_sq"] = steps[i], views[0], views[1]
+            self._m_views.append(views[0])
+            self._v_views.append(views[1])
+            self._u_views.append(views[2])
+            offset += size
+        self._flat = (steps, m, v, update)
+
+    @torch.no_grad()
+    def _adam_step(self, group: dict, params: list, flat_grad: torch.Tensor) -> None:
+        """``torch.optim.Adam``'s update (the formulas of its single-tensor implementation) over
+        the flat buffers of :meth:`_adopt`: m ← lerp(m, g, 1 − β₁), v ← β₂·v + (1 − β₂)·g²,
+        θ ← θ − lr/(1 − β₁ᵗ) · m / (√v/√(1 − β₂ᵗ) + ε)."""
+        state = self.optimizer.state
+        if (
+            self._flat is None
+            or state[params[0]].get("exp_avg") is not self._m_views[0]
+            or state[params[-1]].get("exp_avg_sq") is not self._v_views[-1]
+        ):
+            self._adopt(params)
+        steps, m, v, update = self._flat
+        beta1, beta2 = group["betas"]
+        lr, eps = group["lr"], group["eps"]
+        steps.add_(1.0)
+        lo, hi = steps.aminmax()
+        step = float(lo)
+        if float(hi) != step:
+            raise RuntimeError("ACERFastUpdate: the Adam states have different step counts")
+        m.lerp_(flat_grad, 1 - beta1)
+        v.mul_(beta2).addcmul_(flat_grad, flat_grad, value=1 - beta2)
+        bias_correction1 = 1 - beta1**step
+        bias_correction2 = 1 - beta2**step
+        denom = (v.sqrt() / bias_correction2**0.5).add_(eps)
+        torch.div(m, denom, out=update)
+        update.mul_(-lr / bias_correction1)
+        torch._foreach_add_(params, self._u_views)
+
+    @torch.no_grad()
+    def _clip_flat(self, grad: torch.Tensor) -> torch.Tensor:
+        """``clip_grad_norm_`` of one flat gradient, in place; its norm before clipping."""
+        if grad.numel() == 0:
+            return torch.zeros((), dtype=grad.dtype)
+        norm = torch.linalg.vector_norm(grad)
+        grad.mul_((self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
+        return norm
+
+    @torch.no_grad()
+    def _clip(self, actor: list, critic: list) -> tuple[torch.Tensor, torch.Tensor]:
+        """``nn.utils.clip_grad_norm_`` of the actor's and of the critics' gradients, apart, in
+        place; returns the two norms before clipping."""
+        actor = [g for g in actor if g is not None]
+        critic = [g for g in critic if g is not None]
+        norms = torch._foreach_norm(actor + critic)
+        result = []
+        for grads, part in ((actor, norms[: len(actor)]), (critic, norms[len(actor) :])):
+            if not grads:
+                result.append(torch.zeros(()))
+                continue
+            total = torch.linalg.vector_norm(torch.stack(part))
+            coef = (self.max_grad_norm / (total + 1e-6)).clamp(max=1.0)
+            torch._foreach_mul_(grads, coef)
+            result.append(total)
+        return result[0], result[1]
+
+    @torch.no_grad()
+    def soft_update(self) -> None:
+        """φ_avg ← α·φ_avg + (1 − α)·φ (``SoftUpdate``'s ``lerp_``), then the average network
+        gets the current buffers (``ACERLoss.sync_average_buffers``)."""
+        torch._foreach_lerp_(self._avg_targets, self._avg_sources, 1 - self.average_decay)
+        if self._buffer_targets:
+            torch._foreach_copy_(self._buffer_targets, self._buffer_sources)
