@@ -114,7 +114,9 @@ class _BetaKernel:
         a, b = (s.double() for s in stats)
         a0 = a + b
         h = (
-            torch.lgamma(a) + torch.lgamma(b) - torch.lgamma(a0)
+            torch.lgamma(a)
+            + torch.lgamma(b)
+            - torch.lgamma(a0)
             - (2.0 - a0) * torch.digamma(a0)
             - ((a - 1) * torch.digamma(a) + (b - 1) * torch.digamma(b))
         )
@@ -313,7 +315,9 @@ class ACERFastUpdate:
         return [out[i] for i in self._stat_index]
 
     def _dist(self, stats: Sequence[torch.Tensor]) -> D.Distribution:
-        return self._dist_class(**dict(zip(self._dist_args, stats, strict=True)), **self._dist_kwargs)
+        return self._dist_class(
+            **dict(zip(self._dist_args, stats, strict=True)), **self._dist_kwargs
+        )
 
     # -- the loss --------------------------------------------------------------------------------
     def losses(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
