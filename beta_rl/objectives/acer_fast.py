@@ -218,6 +218,12 @@ class ACERFastUpdate:
         use_kernels: compute log π, H, KL and their φ-gradients in closed form for
             ``ScaledBeta`` and ``BoundedNormal`` (:attr:`kernel`); False, or any other
             distribution: the distribution objects and ``autograd.grad``.
+        compile: ``torch.compile`` the loss (forward and backward) where a closed-form kernel
+            serves the distribution (one graph, no breaks; elsewhere ignored, see
+            :attr:`compiled`). Random draws keep eager's generator (inductor's
+            ``fallback_random``), so the compiled loss agrees with the reference as the eager
+            one does. The first update compiles (about 20–70 s on 2 shared CPU cores), and each
+            new batch shape compiles again; off by default.
     """
 
     def __init__(
@@ -230,6 +236,7 @@ class ACERFastUpdate:
         check: Callable[[dict[str, torch.Tensor]], None] | None = None,
         use_kernels: bool = True,
         fast_adam: bool = True,
+        compile: bool = False,
     ) -> None:
         self.loss = loss
         self.optimizer = optimizer
@@ -260,7 +267,11 @@ class ACERFastUpdate:
                 self._avg_sources.append(value)
         self._buffer_targets = [target[k] for k in loss._buffer_keys]
         self._buffer_sources = [source[k] for k in loss._buffer_keys]
+        self.kernel = None
         self.fused = self._build()
+        self.compiled = bool(compile and self.fused and self.kernel is not None)
+        if self.compiled:
+            self._core = torch.compile(self._core, dynamic=False, options={"fallback_random": True})
 
     # -- the networks as plain modules -----------------------------------------------------------
     def _build(self) -> bool:
@@ -326,13 +337,35 @@ class ACERFastUpdate:
         if not self.fused:
             out = self.loss(batch)
             return {k: out[k] for k in self.loss.out_keys}
-        loss, keys = self.loss, self.loss.tensor_keys
-        shape = batch.batch_size
-        n = loss.num_samples
-        obs = [batch.get(k) for k in self._obs_keys]
+        keys = self.loss.tensor_keys
         nxt = batch.get("next")
-        next_obs = [nxt.get(k) for k in self._obs_keys]
-        action = batch.get(keys.action)
+        shape = batch.batch_size
+        return self._core(
+            [batch.get(k) for k in self._obs_keys],
+            [nxt.get(k) for k in self._obs_keys],
+            batch.get(keys.action),
+            batch.get(keys.sample_log_prob),
+            [batch.get(k) for k in self.loss._stat_keys],
+            nxt.get(keys.reward).reshape(shape),
+            nxt.get(keys.terminated).reshape(shape),
+            nxt.get(keys.done).reshape(shape),
+        )
+
+    def _core(
+        self,
+        obs: list[torch.Tensor],
+        next_obs: list[torch.Tensor],
+        action: torch.Tensor,
+        stored_log_prob: torch.Tensor,
+        behaviour: list[torch.Tensor],
+        reward: torch.Tensor,
+        terminated: torch.Tensor,
+        done: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """:meth:`losses` over the batch's tensors (a function of tensors only)."""
+        loss = self.loss
+        shape = reward.shape
+        n = loss.num_samples
         dim = action.shape[-1]
 
         stats = self._stats(self._policy, obs)
@@ -343,21 +376,20 @@ class ACERFastUpdate:
                 log_pi, dlog_pi = kern.log_prob(phi_now, action, grad=True)
                 a_prime = kern.sample(phi_now)
                 log_pi_prime, dlog_pi_prime = kern.log_prob(phi_now, a_prime, grad=True)
-                behaviour = [batch.get(k) for k in loss._stat_keys]
-                rho = (log_pi - batch.get(keys.sample_log_prob)).exp()
+                rho = (log_pi - stored_log_prob).exp()
                 rho_prime = (log_pi_prime - kern.log_prob(behaviour, a_prime)).exp()
                 samples = kern.sample(phi_now, (n,))
         else:
             leaves = [s.detach().requires_grad_(True) for s in stats]  # φ for g
             dist = self._dist(leaves)
-            behaviour = self._dist([batch.get(k).detach() for k in loss._stat_keys])
+            behaviour_dist = self._dist([x.detach() for x in behaviour])
             log_pi = dist.log_prob(action)
             with torch.no_grad():
                 a_prime = dist.sample()
             log_pi_prime = dist.log_prob(a_prime)
             with torch.no_grad():
-                rho = (log_pi - batch.get(keys.sample_log_prob).detach()).exp()
-                rho_prime = (log_pi_prime - behaviour.log_prob(a_prime)).exp()
+                rho = (log_pi - stored_log_prob.detach()).exp()
+                rho_prime = (log_pi_prime - behaviour_dist.log_prob(a_prime)).exp()
                 samples = dist.sample((n,))
         # V(s_t) and V(s_{t+1}) in one call; A(s, ·) of [u₁..uₙ, a, a′] in one call.
         lead = shape[0]
@@ -372,9 +404,6 @@ class ACERFastUpdate:
             q_prime = value + adv[n + 1] - adv_mean
             v = value.detach()
             q_det = q_tilde.detach()
-            reward = nxt.get(keys.reward).reshape(shape)
-            terminated = nxt.get(keys.terminated).reshape(shape)
-            done = nxt.get(keys.done).reshape(shape)
             traces = loss.lmbda * rho.pow(1.0 / dim).clamp(max=1.0)
             if loss.use_opc:  # Q^ret and Q^opc (unit traces) in one evaluation
                 two = (2, *shape)
