@@ -226,3 +226,73 @@ def test_an_unknown_network_layout_falls_back_to_the_reference():
     ref_state = loss_ref.state_dict()
     for key, value in loss_fast.state_dict().items():
         torch.testing.assert_close(value, ref_state[key], rtol=RTOL, atol=1e-7, msg=key)
+
+
+@pytest.mark.parametrize("dist", ["beta", "gaussian"])
+def test_image_observations_match_the_reference(dist):
+    # The ATV layout: a vector and a local map, each network with its own conv encoder, built
+    # by the trainer's factories (V(s_{t+1}) then runs in a call of its own).
+    from tensordict import TensorDict
+
+    from beta_rl.envs import make_env
+    from beta_rl.trainers.acer import build, make_loss
+    from tests.conftest import compose_config
+
+    cfg = compose_config("algo=acer", "env=atv", f"dist={dist}")
+    probe = make_env(cfg.env, num_envs=1, seed=0)
+    torch.manual_seed(0)
+    actor, value, advantage, norm = build(cfg, probe.observation_spec, probe.action_spec_unbatched)
+    probe.close()
+    loss = make_loss(cfg, actor, value, advantage)
+    g = torch.Generator().manual_seed(1)
+    shape = (2, 5)
+
+    def observation():
+        return {
+            "observation": torch.randn(*shape, 6, generator=g),
+            "local_map": torch.rand(*shape, 1, 20, 20, generator=g) * 2 - 1,
+        }
+
+    with torch.no_grad():
+        batch = actor(TensorDict(observation(), shape))
+        norm.update(batch["observation"] * 3 + 1)
+        loss.sync_average_buffers()
+    ends = torch.rand(*shape, 1, generator=g)
+    batch["next"] = TensorDict(
+        {
+            **observation(),
+            "reward": torch.randn(*shape, 1, generator=g),
+            "terminated": ends < 0.2,
+            "done": ends < 0.4,
+        },
+        shape,
+    )
+    fast = ACERFastUpdate(loss, make_optim(loss))
+    assert fast.fused and fast._split_value
+    params = trained(loss)
+    torch.manual_seed(3)
+    ref = loss(batch)
+    ref_grads = torch.autograd.grad(ref["loss_objective"] + ref["loss_critic"], params)
+    torch.manual_seed(3)
+    ours = fast.losses(batch)
+    our_grads = torch.autograd.grad(ours["loss_objective"] + ours["loss_critic"], params)
+    for key in loss.out_keys:
+        torch.testing.assert_close(ours[key], ref[key], rtol=RTOL, atol=1e-7, msg=key)
+    # Every tensor of the actor and V to 1e-5. A's are reached only through
+    # A(s, a) − (1/n)·Σᵢ A(s, uᵢ): the gradients of its conv encoder are differences of nearly
+    # equal terms, 1e-4 of its largest gradient, and the two paths round them apart (up to 1e-4
+    # relative there, 1e-8 of the largest gradient); A is compared as a whole, norm-wise.
+    names = [n for n, p in loss.named_parameters() if p.requires_grad]
+    errors = relative_errors(our_grads, ref_grads)
+    for name, error in zip(names, errors, strict=True):
+        if not name.startswith("advantage"):
+            assert error < RTOL, name
+    pairs = [
+        (a, b)
+        for n, a, b in zip(names, our_grads, ref_grads, strict=True)
+        if n.startswith("advantage")
+    ]
+    ours_a = torch.cat([a.reshape(-1) for a, _ in pairs])
+    ref_a = torch.cat([b.reshape(-1) for _, b in pairs])
+    assert ((ours_a - ref_a).norm() / ref_a.norm()).item() < RTOL
+    assert ((ours_a - ref_a).abs().max() / ref_a.abs().max()).item() < RTOL

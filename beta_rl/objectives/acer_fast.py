@@ -10,8 +10,9 @@ network's soft update, with fewer and larger calls:
 
 * the networks are called as the plain ``nn.Module``s inside the loss's ``TensorDictModule``s
   (the same ``Parameter`` objects), on tensors;
-* V(s_t) and V(s_{t+1}) are one call on the concatenated observations; the advantage network
-  A(s, ·) is one call on the stacked actions [u₁..uₙ, a, a′] (its encoder runs once per state);
+* V(s_t) and V(s_{t+1}) are one call on the concatenated observations (vector observations;
+  with an image V(s_{t+1}) is a call without a graph); the advantage network A(s, ·) is one
+  call on the stacked actions [u₁..uₙ, a, a′] (its encoder runs once per state);
 * the average policy network is a copy of the policy's module whose tensors *are* the loss's
   ``target_actor_network_params`` (no parameter swapping per call);
 * Q^ret and Q^opc are one Retrace evaluation over stacked traces;
@@ -94,47 +95,51 @@ class _BetaKernel:
         self.low64, self.scale64 = low.double(), self.scale.double()
         self.log_scale64 = torch.log(self.scale64)
 
-    def _unit(self, value: torch.Tensor) -> torch.Tensor:
-        eps = torch.finfo(value.dtype).eps
-        return ((value.double() - self.low64) / self.scale64).clamp(eps, 1.0 - eps)
+    def prepare(self, stats, order: int = 2):
+        """α, β, α + β in float64, stacked, with their lgamma and, up to ``order``, digamma and
+        trigamma: every term below reads them, so each special function runs once per φ."""
+        a, b = (x.double() for x in stats)
+        x = torch.stack([a, b, a + b])
+        prepared = {"x": x, "lgamma": torch.lgamma(x), "dtype": stats[0].dtype}
+        if order >= 1:
+            prepared["digamma"] = torch.digamma(x)
+        if order >= 2:
+            prepared["trigamma"] = torch.polygamma(1, x)
+        return prepared
 
-    def log_prob(self, stats, value, grad: bool = False):
-        a, b = (s.double() for s in stats)
-        u = self._unit(value)
+    def log_prob(self, prep, value, grad: bool = False):
+        """log π(value) (``ScaledBeta.log_prob``; ``value`` may have leading sample dims)."""
+        (a, b, _), (lg_a, lg_b, lg_s) = prep["x"], prep["lgamma"]
+        eps = torch.finfo(value.dtype).eps
+        u = ((value.double() - self.low64) / self.scale64).clamp(eps, 1.0 - eps)
         log_u, log_1mu = torch.log(u), torch.log(1.0 - u)
-        lg_ab = torch.lgamma(a + b)
-        log_f = (a - 1) * log_u + (b - 1) * log_1mu + lg_ab - (torch.lgamma(a) + torch.lgamma(b))
+        log_f = (a - 1) * log_u + (b - 1) * log_1mu + lg_s - (lg_a + lg_b)
         out = (log_f - self.log_scale64).sum(-1).to(value.dtype)
         if not grad:
             return out
-        psi_ab = torch.digamma(a + b)
-        return out, (log_u - torch.digamma(a) + psi_ab, log_1mu - torch.digamma(b) + psi_ab)
+        psi_a, psi_b, psi_s = prep["digamma"]
+        return out, (log_u - psi_a + psi_s, log_1mu - psi_b + psi_s)
 
-    def entropy(self, stats):
-        a, b = (s.double() for s in stats)
-        a0 = a + b
-        h = (
-            torch.lgamma(a)
-            + torch.lgamma(b)
-            - torch.lgamma(a0)
-            - (2.0 - a0) * torch.digamma(a0)
-            - ((a - 1) * torch.digamma(a) + (b - 1) * torch.digamma(b))
-        )
-        out = (h + self.log_scale64).sum(-1).to(stats[0].dtype)
-        t0 = (a0 - 2.0) * torch.polygamma(1, a0)
-        return out, (t0 - (a - 1) * torch.polygamma(1, a), t0 - (b - 1) * torch.polygamma(1, b))
+    def entropy(self, prep):
+        (a, b, s), (lg_a, lg_b, lg_s) = prep["x"], prep["lgamma"]
+        (psi_a, psi_b, psi_s), (tri_a, tri_b, tri_s) = prep["digamma"], prep["trigamma"]
+        h = lg_a + lg_b - lg_s - (2.0 - s) * psi_s - ((a - 1) * psi_a + (b - 1) * psi_b)
+        out = (h + self.log_scale64).sum(-1).to(prep["dtype"])
+        t0 = (s - 2.0) * tri_s
+        return out, (t0 - (a - 1) * tri_a, t0 - (b - 1) * tri_b)
 
-    def kl(self, p_stats, q_stats):
-        ap, bp = (s.double() for s in p_stats)
-        aq, bq = (s.double() for s in q_stats)
-        sp, sq = ap + bp, aq + bq
-        psi_ap, psi_bp, psi_sp = torch.digamma(ap), torch.digamma(bp), torch.digamma(sp)
-        t1 = aq.lgamma() + bq.lgamma() + sp.lgamma()
-        t2 = ap.lgamma() + bp.lgamma() + sq.lgamma()
+    def kl(self, p, q):
+        """KL(p‖q) and its gradient with respect to q's (α, β); p needs digamma, q all."""
+        (ap, bp, sp), (lg_ap, lg_bp, lg_sp) = p["x"], p["lgamma"]
+        (aq, bq, sq), (lg_aq, lg_bq, lg_sq) = q["x"], q["lgamma"]
+        psi_ap, psi_bp, psi_sp = p["digamma"]
+        psi_aq, psi_bq, psi_sq = q["digamma"]
+        t1 = lg_aq + lg_bq + lg_sp
+        t2 = lg_ap + lg_bp + lg_sq
         kl = t1 - t2 + (ap - aq) * psi_ap + (bp - bq) * psi_bp + (sq - sp) * psi_sp
-        out = kl.sum(-1).to(q_stats[0].dtype)
-        common = psi_sp - torch.digamma(sq)
-        return out, (torch.digamma(aq) - psi_ap + common, torch.digamma(bq) - psi_bp + common)
+        out = kl.sum(-1).to(q["dtype"])
+        common = psi_sp - psi_sq
+        return out, (psi_aq - psi_ap + common, psi_bq - psi_bp + common)
 
     def sample(self, stats, shape=()):
         a, b = stats
@@ -154,6 +159,9 @@ class _NormalKernel:
 
     def __init__(self, low: torch.Tensor, high: torch.Tensor, clip: str) -> None:
         self.low, self.high, self.clip = low, high, clip
+
+    def prepare(self, stats, order: int = 2):
+        return stats
 
     def log_prob(self, stats, value, grad: bool = False):
         loc, scale = stats
@@ -303,6 +311,7 @@ class ACERFastUpdate:
             return False
         dist_module, stat_module = dist_modules[0], stat_modules[0]
         self._obs_keys = list(actor.in_keys)
+        self._split_value = len(self._obs_keys) > 1  # an image entry beside the vector
         self._policy = stat_module.module
         out = list(stat_module.out_keys)
         self._stat_index = [out.index(k) for k in loss._stat_keys]
@@ -373,11 +382,16 @@ class ACERFastUpdate:
         if kern is not None:
             phi_now = [x.detach() for x in stats]
             with torch.no_grad():
-                log_pi, dlog_pi = kern.log_prob(phi_now, action, grad=True)
+                now = kern.prepare(phi_now)
                 a_prime = kern.sample(phi_now)
-                log_pi_prime, dlog_pi_prime = kern.log_prob(phi_now, a_prime, grad=True)
+                # log π of a and a′ in one evaluation
+                both_logp, both_grads = kern.log_prob(now, torch.stack([action, a_prime]), True)
+                log_pi, log_pi_prime = both_logp[0], both_logp[1]
+                dlog_pi = [d[0] for d in both_grads]
+                dlog_pi_prime = [d[1] for d in both_grads]
+                mu = kern.prepare(behaviour, order=0)
                 rho = (log_pi - stored_log_prob).exp()
-                rho_prime = (log_pi_prime - kern.log_prob(behaviour, a_prime)).exp()
+                rho_prime = (log_pi_prime - kern.log_prob(mu, a_prime)).exp()
                 samples = kern.sample(phi_now, (n,))
         else:
             leaves = [s.detach().requires_grad_(True) for s in stats]  # φ for g
@@ -391,11 +405,19 @@ class ACERFastUpdate:
                 rho = (log_pi - stored_log_prob.detach()).exp()
                 rho_prime = (log_pi_prime - behaviour_dist.log_prob(a_prime)).exp()
                 samples = dist.sample((n,))
-        # V(s_t) and V(s_{t+1}) in one call; A(s, ·) of [u₁..uₙ, a, a′] in one call.
-        lead = shape[0]
-        both = [torch.cat([o, o2], 0) for o, o2 in zip(obs, next_obs, strict=True)]
-        values = self._value(*both).squeeze(-1)
-        value, next_value = values[:lead], values[lead:].detach()
+        # V(s_t) and V(s_{t+1}) in one call (for vector observations, where the call's cost
+        # is its overhead; with an image the encoder's arithmetic dominates, and V(s_{t+1})
+        # runs without a graph, so that the backward pass skips it); A(s, ·) of
+        # [u₁..uₙ, a, a′] in one call, its encoder run once per state.
+        if self._split_value:
+            value = self._value(*obs).squeeze(-1)
+            with torch.no_grad():
+                next_value = self._value(*next_obs).squeeze(-1)
+        else:
+            lead = shape[0]
+            both = [torch.cat([o, o2], 0) for o, o2 in zip(obs, next_obs, strict=True)]
+            values = self._value(*both).squeeze(-1)
+            value, next_value = values[:lead], values[lead:].detach()
         actions = torch.cat([samples, action.unsqueeze(0), a_prime.unsqueeze(0)], 0)
         adv = self._advantage(*obs, actions).squeeze(-1)
         adv_mean = adv[:n].mean(0)
@@ -427,13 +449,13 @@ class ACERFastUpdate:
             average_stats = self._stats(self._average, obs)
         if kern is not None:
             with torch.no_grad():
-                entropy, dentropy = kern.entropy(phi_now)
+                entropy, dentropy = kern.entropy(now)
                 objective = (
                     weight * log_pi * (q_opc - v)
                     + correction * (q_prime - v) * log_pi_prime
                     + loss.entropy_coeff * entropy
                 )
-                kl, dkl = kern.kl(average_stats, phi_now)
+                kl, dkl = kern.kl(kern.prepare(average_stats, order=1), now)
                 # g = Σ coefficient·∇φ(term), the coefficients those of the objective above.
                 c1 = (weight * (q_opc - v)).unsqueeze(-1).double()
                 c2 = (correction * (q_prime - v)).unsqueeze(-1).double()
