@@ -171,6 +171,7 @@ def env_steps_per_second(cfg, learner, iterations: int, ratio: float, seed: int)
     buffer = ReplayBuffer(storage=LazyTensorStorage(2000), batch_size=1)
     keys = learner.loss.in_keys
     torch.manual_seed(seed)
+    counts = torch.Generator().manual_seed(seed)  # the same replay counts for every path
     frames = updates = 0
     start = None
     try:
@@ -184,7 +185,7 @@ def env_steps_per_second(cfg, learner, iterations: int, ratio: float, seed: int)
             for chunk in data.split(1, 0):
                 learner.update(chunk)
                 updates += 1
-                for _ in range(int(torch.poisson(torch.tensor(ratio)).item())):
+                for _ in range(int(torch.poisson(torch.tensor(ratio), counts).item())):
                     learner.update(buffer.sample())
                     updates += 1
             update_observation_statistics(learner.norm, learner.loss, data["observation"])
