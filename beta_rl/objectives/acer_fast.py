@@ -32,6 +32,17 @@ actor's own class and keyword arguments. A policy whose networks do not have the
 module knows (one ``TensorDictModule`` producing the statistics, an advantage network reading
 the action last) falls back to the reference ``loss(batch)`` path (:attr:`ACERFastUpdate.fused`
 says which one runs).
+
+In a trainer, the whole ``update`` becomes::
+
+    fast = ACERFastUpdate(
+        loss, optim, average_decay=algo.average_decay, max_grad_norm=algo.max_grad_norm,
+        check=lambda values: ensure_finite(values, iteration=iteration, checkpoint=ckpt_path),
+    )
+    metrics = fast(batch)  # the same keys as before: loss_critic, ..., grad_norm_critic
+
+The observation statistics stay the trainer's (``update_observation_statistics`` after each
+batch, as now); the optimizer's state stays Adam's (checkpoints unchanged).
 """
 
 from __future__ import annotations
