@@ -296,3 +296,24 @@ def test_image_observations_match_the_reference(dist):
     ref_a = torch.cat([b.reshape(-1) for _, b in pairs])
     assert ((ours_a - ref_a).norm() / ref_a.norm()).item() < RTOL
     assert ((ours_a - ref_a).abs().max() / ref_a.abs().max()).item() < RTOL
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dist", ["beta", "gaussian"])
+def test_the_compiled_loss_matches_the_reference(dist):
+    # torch.compile of the loss (20–70 s on 2 shared cores): the same draws (eager's RNG) and
+    # the same losses and gradients as the reference, over two updates' worth of batches.
+    loss, batch = moved_loss(dist, 9)
+    fast = ACERFastUpdate(loss, make_optim(loss), compile=True)
+    assert fast.compiled
+    params = trained(loss)
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        ref = loss(batch)
+        ref_grads = torch.autograd.grad(ref["loss_objective"] + ref["loss_critic"], params)
+        torch.manual_seed(seed)
+        ours = fast.losses(batch)
+        our_grads = torch.autograd.grad(ours["loss_objective"] + ours["loss_critic"], params)
+        for key in loss.out_keys:
+            torch.testing.assert_close(ours[key], ref[key], rtol=RTOL, atol=1e-7, msg=key)
+        assert max(relative_errors(our_grads, ref_grads)) < RTOL
