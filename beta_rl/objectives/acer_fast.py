@@ -203,14 +203,20 @@ class _NormalKernel:
         return x.clamp(self.low, self.high) if self.clip == "action" else x
 
 
-def _kernel(dist_class: type, kwargs: dict):
-    """The closed-form kernel of a distribution, or None (the generic autograd path)."""
+def _kernel(dist_class: type, kwargs: dict, like: torch.Tensor):
+    """The closed-form kernel of a distribution, or None (the generic autograd path); its
+    bounds in the dtype and on the device of ``like`` (as the distributions cast them)."""
+
+    def bounds(low: float, high: float) -> tuple[torch.Tensor, torch.Tensor]:
+        return tuple(
+            torch.as_tensor(kwargs.get(k, d), dtype=like.dtype, device=like.device)
+            for k, d in (("low", low), ("high", high))
+        )
+
     if dist_class is ScaledBeta:
-        low, high = (torch.as_tensor(kwargs.get(k, d)) for k, d in (("low", 0.0), ("high", 1.0)))
-        return _BetaKernel(low.float(), high.float())
+        return _BetaKernel(*bounds(0.0, 1.0))
     if dist_class is BoundedNormal:
-        low, high = (torch.as_tensor(kwargs.get(k, d)) for k, d in (("low", -1.0), ("high", 1.0)))
-        return _NormalKernel(low.float(), high.float(), kwargs.get("clip", "env"))
+        return _NormalKernel(*bounds(-1.0, 1.0), kwargs.get("clip", "env"))
     return None
 
 
@@ -218,6 +224,11 @@ class ACERFastUpdate:
     """One ACER update of a batch of segments ``[B, T]``: the losses of ``loss`` (an
     :class:`~beta_rl.objectives.acer.ACERLoss`), their gradients, clipping, ``optimizer.step()``
     and the average policy network's soft update, as the ACER trainer's ``update`` does them.
+
+    Build it after the loss is on its device (the trainer's ``make_loss(...).to(device)``): the
+    average network is bound to the loss's target tensors and the kernels' bounds are put on
+    that device once. Restoring a checkpoint afterwards is fine (``load_state_dict`` copies into
+    the same tensors; a replaced optimizer state is adopted at the next update).
 
     Args:
         loss: the reference loss; its networks, parameters (the same tensors, not copies),
@@ -329,7 +340,8 @@ class ACERFastUpdate:
         self._dist_class = dist_module.distribution_class
         self._dist_kwargs = dict(dist_module.distribution_kwargs or {})
         self._dist_args = [k[-1] if isinstance(k, tuple) else k for k in dist_module.dist_keys]
-        self.kernel = _kernel(self._dist_class, self._dist_kwargs) if self.use_kernels else None
+        if self.use_kernels:  # the loss on its device first: the bounds go where φ will be
+            self.kernel = _kernel(self._dist_class, self._dist_kwargs, self.actor_params[0])
         self._value = value.module
         self._advantage = advantage.module
         # The average policy: a copy of the policy's module holding the target tensors.
@@ -597,8 +609,10 @@ class ACERFastUpdate:
         sizes = [p.numel() for p in params]
         total, dtype = sum(sizes), params[0].dtype
         steps = torch.zeros(len(params), dtype=torch.get_default_dtype())
-        m, v = torch.zeros(total, dtype=dtype), torch.zeros(total, dtype=dtype)
-        update = torch.empty(total, dtype=dtype)
+        device = params[0].device
+        m = torch.zeros(total, dtype=dtype, device=device)
+        v = torch.zeros(total, dtype=dtype, device=device)
+        update = torch.empty(total, dtype=dtype, device=device)
         self._m_views, self._v_views, self._u_views = [], [], []
         offset = 0
         for i, (p, size) in enumerate(zip(params, sizes, strict=True)):
@@ -648,7 +662,7 @@ class ACERFastUpdate:
     def _clip_flat(self, grad: torch.Tensor) -> torch.Tensor:
         """``clip_grad_norm_`` of one flat gradient, in place; its norm before clipping."""
         if grad.numel() == 0:
-            return torch.zeros((), dtype=grad.dtype)
+            return grad.new_zeros(())
         norm = torch.linalg.vector_norm(grad)
         grad.mul_((self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
         return norm
@@ -663,7 +677,7 @@ class ACERFastUpdate:
         result = []
         for grads, part in ((actor, norms[: len(actor)]), (critic, norms[len(actor) :])):
             if not grads:
-                result.append(torch.zeros(()))
+                result.append(torch.zeros((), device=self.actor_params[0].device))
                 continue
             total = torch.linalg.vector_norm(torch.stack(part))
             coef = (self.max_grad_norm / (total + 1e-6)).clamp(max=1.0)
