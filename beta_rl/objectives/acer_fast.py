@@ -57,10 +57,9 @@ from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
 from torch import distributions as D
 from torch import nn
 
-from beta_rl.distributions import BoundedNormal, ScaledBeta, policy_entropy
+from beta_rl.distributions import BoundedNormal, ScaledBeta, policy_entropy, policy_kl
 from beta_rl.objectives.acer import (
     ACERLoss,
-    _kl,
     retrace_targets,
     truncated_importance_weights,
     trust_region_projection,
@@ -500,7 +499,7 @@ class ACERFastUpdate:
             )
             average = self._dist(average_stats)
             k_leaves = [s.detach().requires_grad_(True) for s in stats]  # φ for k
-            kl = _kl(average, self._dist(k_leaves))
+            kl = policy_kl(average, self._dist(k_leaves))
             grads = torch.autograd.grad(objective.sum() + kl.sum(), [*leaves, *k_leaves])
             m = len(leaves)
             g_flat, k_flat = torch.cat(grads[:m], -1), torch.cat(grads[m:], -1)
