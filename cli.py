@@ -6,6 +6,7 @@ Usage::
     beta-rl algo=ac dist=gaussian dist.clip=action env=mountaincar total_frames=100000
     beta-rl -m dist=beta,gaussian seed=0,1,2  # a multirun sweep
     beta-rl --cfg job                         # print the composed config
+    beta-rl --help                            # the groups, the config and more examples
 
 User errors (a bad value, an unknown option) print one line and exit with code 2; a run that
 diverges (a NaN or inf in a loss, gradient or parameter) stops with one line and exit code 3. Ctrl-C
@@ -15,68 +16,48 @@ exit code 130 or 143; a second Ctrl-C stops at once (exit code 130). In a multir
 a job that fails (a bad value in one combination, a crash) is reported in one line, its traceback
 written to ``<run_dir>/FAILED``, and the sweep goes on; the command then exits with code 1 and a
 line naming the failed jobs.
+
+Hydra composes the config once per launch and reports what it cannot compose (an unknown option,
+key or override syntax); :func:`main` turns its exception into one line. The :class:`Preflight`
+callback checks a single run's values (:func:`beta_rl.train.preflight`) before Hydra creates or
+rewrites the run directory, and a sweep's group options before Hydra creates the sweep directory.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import logging
-import re
+import os
+import shutil
 import signal
 import sys
 import traceback
+from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import (
+    ConfigCompositionException,
+    MissingConfigException,
+    OverrideParseException,
+    SearchPathException,
+)
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, InterpolationResolutionError
 
 from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 
 CONFIG_PACKAGE = "beta_rl.conf"
-_GROUP_OVERRIDE = re.compile(r"^[+~]?([a-z_]+)=([A-Za-z0-9_.,\-]*)$")
-_KEY_OVERRIDE = re.compile(r"^([A-Za-z_][\w]*(?:\.[\w]+)*)=")
-
+# What Hydra raises for bad command-line input; anything else from Hydra is a bug and raises.
+HYDRA_USER_ERRORS = (ConfigCompositionException, OverrideParseException, SearchPathException)
 
 _FAILED_JOBS: list[str] = []  # the jobs of this process's multirun that failed (see FailedJobs)
-
-
-def _job_failed(err: BaseException) -> None:
-    """Record a failed multirun job: one line on stderr, the traceback in ``<run_dir>/FAILED``."""
-    hc = HydraConfig.get()
-    name = " ".join(hc.overrides.task) or f"job {hc.job.num}"
-    run_dir = Path(hc.runtime.output_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "FAILED").write_text("".join(traceback.format_exception(err)))
-    first = str(err).splitlines()[0] if str(err) else type(err).__name__
-    print(f"beta-rl: job failed ({name}): {first}; the sweep goes on", file=sys.stderr)
-
-
-class FailedJobs(Callback):
-    """Collects a multirun's failed jobs from their ``FAILED`` files, in the process that runs
-    the sweep: a launcher may run the jobs elsewhere (joblib workers, submitit or SLURM jobs, ray
-    tasks), where :func:`_job_failed` cannot reach this process's memory. Registered as
-    ``hydra.callbacks.failed_jobs`` in conf/config.yaml."""
-
-    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
-        self._before = self._failed_files(config)  # FAILED files of an earlier sweep, kept apart
-
-    def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
-        from omegaconf import OmegaConf
-
-        for path, mtime in sorted(self._failed_files(config).items()):
-            if self._before.get(path) == mtime:
-                continue
-            overrides = path.parent / ".hydra" / "overrides.yaml"
-            task = OmegaConf.load(overrides) if overrides.exists() else []
-            _FAILED_JOBS.append(" ".join(task) or path.parent.name)
-
-    @staticmethod
-    def _failed_files(config: DictConfig) -> dict[Path, float]:
-        sweep = Path(config.hydra.sweep.dir)
-        return {p: p.stat().st_mtime for p in sweep.glob("**/FAILED")} if sweep.is_dir() else {}
+_NEW_SWEEP_DIR: Path | None = None  # the folder this launch's sweep created (see Preflight)
 
 
 def _fail(message: str) -> None:
@@ -90,49 +71,85 @@ def group_options(group: str) -> list[str]:
     return sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
-def check_group_overrides(args: list[str]) -> None:
-    """Reject ``GROUP=OPTION`` (or a sweep ``GROUP=A,B``) naming an option that does not exist,
-    with one line listing the options (Hydra's own message spans many lines)."""
-    root = resources.files(CONFIG_PACKAGE)
-    groups = {p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("_")}
-    for arg in args:
-        match = _GROUP_OVERRIDE.match(arg)
-        if not match or match.group(1) not in groups or arg.startswith("~"):
-            continue
-        group, value = match.groups()
-        options = group_options(group)
-        for option in value.split(","):
-            if option not in options:
-                _fail(f"{group}={option} is not an option; allowed: {', '.join(options)}")
+def one_line(err: Exception) -> str:
+    """Hydra's report of bad command-line input (several lines, or a traceback) as one line that
+    names the bad value and what is allowed."""
+    if isinstance(err, MissingConfigException) and err.options and err.missing_cfg_file:
+        group, _, option = err.missing_cfg_file.rpartition("/")
+        return f"{group}={option} is not an option; allowed: {', '.join(err.options)}"
+    if isinstance(err, OverrideParseException):
+        return f"{err.override}: {err.message.splitlines()[0]}; allowed: Hydra's override grammar"
+    if isinstance(err.__cause__, (ConfigAttributeError, ConfigKeyError)) and "use +" in str(err):
+        # Hydra's "Could not override 'KEY'.\nTo append to your config use +KEY=VALUE"
+        override = str(err).rsplit("use +", 1)[1].strip()
+        return f"{override}: no such config key; to add a new one write +{override}"
+    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
 
 
-def check_key_overrides(args: list[str]) -> None:
-    """Reject ``KEY=VALUE`` for a key the config does not have, in one line (Hydra's message
-    spans many lines). The config checked is the defaults with the command's group choices (the
-    first option of a sweep); ``+KEY=``, ``~KEY``, ``hydra.*`` and flags are left to Hydra."""
-    from hydra import compose, initialize_config_module
-    from omegaconf import OmegaConf
+def _job_failed(err: BaseException) -> None:
+    """Record a failed multirun job: one line on stderr, the traceback in ``<run_dir>/FAILED``."""
+    hc = HydraConfig.get()
+    name = " ".join(hc.overrides.task) or f"job {hc.job.num}"
+    run_dir = Path(hc.runtime.output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "FAILED").write_text("".join(traceback.format_exception(err)))
+    first = str(err).splitlines()[0] if str(err) else type(err).__name__
+    print(f"beta-rl: job failed ({name}): {first}; the sweep goes on", file=sys.stderr)
 
-    root = resources.files(CONFIG_PACKAGE)
-    groups = {p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("_")}
-    choices, keys = [], []
-    for arg in args:
-        match = _GROUP_OVERRIDE.match(arg)
-        if match and match.group(1) in groups:
-            plus = "+" if arg.startswith("+") else ""
-            choices.append(f"{plus}{match.group(1)}={match.group(2).split(',')[0]}")
-            continue
-        match = _KEY_OVERRIDE.match(arg)
-        if match and not match.group(1).startswith("hydra."):
-            keys.append((arg, match.group(1)))
-    if not keys:
-        return
-    with initialize_config_module(CONFIG_PACKAGE, version_base=None):
-        cfg = compose("config", overrides=choices)
-    missing = object()
-    for arg, key in keys:
-        if OmegaConf.select(cfg, key, default=missing) is missing:
-            _fail(f"{arg}: no such config key; to add a new one write +{arg}")
+
+class Preflight(Callback):
+    """Bad input stops a launch before Hydra writes anything (registered as
+    ``hydra.callbacks.preflight`` in conf/config.yaml). A callback's exceptions are only warned
+    about by Hydra, so a bad value exits here, with one line and code 2."""
+
+    def on_run_start(self, config: DictConfig, **kwargs) -> None:
+        """A single run: its values, device, logger, checkpoint and environment
+        (:func:`beta_rl.train.preflight`), before Hydra creates the run directory (or rewrites
+        the ``.hydra/`` record of a run already there)."""
+        from beta_rl.train import preflight
+
+        task = copy.deepcopy(config)
+        with open_dict(task):
+            del task["hydra"]
+        try:
+            preflight(task, OmegaConf.select(config, "hydra.run.dir"))
+        except ConfigError as err:
+            _fail(str(err))
+        except InterpolationResolutionError as err:  # KEY=${nope}
+            _fail(f"{err.full_key}: {str(err).splitlines()[0]}")
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        """A sweep: Hydra composes every job before it launches any, but after it has written
+        ``multirun.yaml`` into the sweep directory; :func:`main` removes a directory this launch
+        created there if composition fails (each job's values are checked as it starts)."""
+        global _NEW_SWEEP_DIR
+        new = Path(config.hydra.sweep.dir).absolute()
+        while not new.parent.exists():
+            new = new.parent
+        _NEW_SWEEP_DIR = None if new.exists() else new
+
+
+class FailedJobs(Callback):
+    """Collects a multirun's failed jobs from their ``FAILED`` files, in the process that runs
+    the sweep: a launcher may run the jobs elsewhere (joblib workers, submitit or SLURM jobs, ray
+    tasks), where :func:`_job_failed` cannot reach this process's memory. Registered as
+    ``hydra.callbacks.failed_jobs`` in conf/config.yaml."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        self._before = self._failed_files(config)  # FAILED files of an earlier sweep, kept apart
+
+    def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
+        for path, mtime in sorted(self._failed_files(config).items()):
+            if self._before.get(path) == mtime:
+                continue
+            overrides = path.parent / ".hydra" / "overrides.yaml"
+            task = OmegaConf.load(overrides) if overrides.exists() else []
+            _FAILED_JOBS.append(" ".join(task) or path.parent.name)
+
+    @staticmethod
+    def _failed_files(config: DictConfig) -> dict[Path, float]:
+        sweep = Path(config.hydra.sweep.dir)
+        return {p: p.stat().st_mtime for p in sweep.glob("**/FAILED")} if sweep.is_dir() else {}
 
 
 @hydra.main(version_base=None, config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config")
@@ -189,36 +206,42 @@ def run(cfg: DictConfig) -> float:
     return summary["final_return"]
 
 
-def preflight(args: list[str]) -> None:
-    """A single run is checked before Hydra creates its run directory (and rewrites the
-    ``.hydra/`` record of a run already there): its config, device, checkpoint and environment
-    (:func:`beta_rl.train.preflight`). A multirun checks each job as it starts; other flags
-    (``--cfg``, ``--help``) are left to Hydra."""
-    if any(arg.startswith("-") for arg in args):
-        return
-    from hydra import compose, initialize_config_module
-
-    from beta_rl.train import preflight as check
-
-    run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("hydra.run.dir=")), None)
-    task = [a for a in args if not a.lstrip("+~").startswith(("hydra.", "hydra/"))]
+@contextlib.contextmanager
+def _hydra_errors_raised() -> Iterator[None]:
+    """Hydra's own switch (``HYDRA_FULL_ERROR=1``) to raise its exceptions instead of printing
+    them, so that :func:`main` can report bad input in one line and bugs raise as they are."""
+    before = os.environ.get("HYDRA_FULL_ERROR")
+    os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
-        with initialize_config_module(CONFIG_PACKAGE, version_base=None):
-            cfg = compose("config", overrides=task)
-    except Exception:  # an override Hydra itself rejects: Hydra reports it as it starts
-        return
-    try:
-        check(cfg, run_dir)
-    except ConfigError as err:
-        _fail(str(err))
+        yield
+    finally:
+        if before is None:
+            del os.environ["HYDRA_FULL_ERROR"]
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = before
+
+
+def _remove_new_sweep_dir() -> None:
+    """Bad input loses nothing and leaves nothing: the sweep folder this launch created, if all
+    it holds is Hydra's ``multirun.yaml`` (a sweep that failed to compose ran no job)."""
+    new = getattr(sys.modules.get("cli"), "_NEW_SWEEP_DIR", _NEW_SWEEP_DIR)
+    if new is not None and new.is_dir():
+        files = [p for p in new.rglob("*") if not p.is_dir()]
+        if [p.name for p in files] == ["multirun.yaml"]:
+            shutil.rmtree(new)
 
 
 def main() -> None:
     """Console-script entry point."""
-    check_group_overrides(sys.argv[1:])
-    check_key_overrides(sys.argv[1:])
-    preflight(sys.argv[1:])
-    run()
+    global _NEW_SWEEP_DIR
+    _FAILED_JOBS.clear()
+    _NEW_SWEEP_DIR = None
+    try:
+        with _hydra_errors_raised():
+            run()
+    except HYDRA_USER_ERRORS as err:
+        _remove_new_sweep_dir()
+        _fail(one_line(err))
     # FailedJobs, instantiated by Hydra from `cli.FailedJobs`, fills the `cli` module's list
     # (under `python cli.py` this module is `__main__`, another copy).
     failed = getattr(sys.modules.get("cli"), "_FAILED_JOBS", _FAILED_JOBS)

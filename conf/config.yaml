@@ -9,6 +9,7 @@ defaults:
   # Per-(algo, env, dist) settings chosen by a tuning protocol (conf/tuned/README.md), if any;
   # command-line overrides still win.
   - optional tuned: ${algo}_${env}_${dist}
+  - override hydra/help: beta_rl  # `beta-rl --help` (conf/hydra/help/beta_rl.yaml)
   - _self_
 
 seed: 0                            # seeds torch, numpy, the environments and the RBF features
@@ -42,3 +43,5 @@ hydra:
   callbacks:
     failed_jobs:             # a multirun's failed jobs, from their FAILED files, whatever the
       _target_: cli.FailedJobs  # launcher (joblib workers, SLURM jobs): the command exits 1
+    preflight:               # bad input stops a run (a sweep) before its directory is written
+      _target_: cli.Preflight
