@@ -1,4 +1,5 @@
-"""Shared fixtures: config composition with Hydra's compose API, and the installed CLI."""
+"""Shared fixtures: config composition with Hydra's compose API, the CLI in this process
+(``main``: most CLI tests) and the installed command (``cli``, ``run_cli``: a handful)."""
 
 from __future__ import annotations
 
@@ -61,5 +62,27 @@ def cli(tmp_path):
 
     def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
         return run_cli(*args, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path, timeout=timeout)
+
+    return _run
+
+
+@pytest.fixture
+def main(capsys, monkeypatch):
+    """Run ``beta-rl ARGS`` in this process: :func:`cli.main`, the console script's own code,
+    without a start-up of Python, torch and Hydra per call. Returns what a subprocess would."""
+    import cli
+
+    def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+        if cwd is not None:
+            monkeypatch.chdir(cwd)
+        monkeypatch.setattr(sys, "argv", ["beta-rl", *args])
+        capsys.readouterr()
+        try:
+            cli.main()
+            code = 0
+        except SystemExit as exit_:
+            code = exit_.code if isinstance(exit_.code, int) else (exit_.code is not None)
+        out = capsys.readouterr()
+        return subprocess.CompletedProcess(["beta-rl", *args], code, out.out, out.err)
 
     return _run

@@ -5,6 +5,7 @@ with code 2, show no traceback, and leave every file of that run as it was."""
 from __future__ import annotations
 
 import hashlib
+import os
 import sys
 from pathlib import Path
 
@@ -116,17 +117,19 @@ def _digest(folder: Path) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory) -> dict[str, Path]:
     """A finished TRPO run (metrics, checkpoints, .hydra record) and some bad files."""
+    import cli
+
     root = tmp_path_factory.mktemp("bad_input")
     run = root / "run"
-    result = run_cli(
-        *TRPO,
-        "total_frames=400",
-        "logger=csv",
-        "eval.episodes=1",
-        f"hydra.run.dir={run}",
-        cwd=root,
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
+    argv, cwd = sys.argv, os.getcwd()
+    sys.argv = ["beta-rl", *TRPO, "total_frames=400", "logger=csv", "eval.episodes=1"]
+    sys.argv.append(f"hydra.run.dir={run}")
+    os.chdir(root)
+    try:
+        cli.main()  # in this process, as the cases below: no start-up
+    finally:
+        sys.argv = argv
+        os.chdir(cwd)
     ckpt = run / "checkpoints" / "last.pt"
     truncated = root / "truncated.pt"
     truncated.write_bytes(ckpt.read_bytes()[:1000])
@@ -190,7 +193,8 @@ def test_bad_input_gets_one_line_exit_code_2_and_loses_nothing(
     assert _digest(run) == before
 
 
-SUBPROCESS = ["unknown-option", "negative-replay-ratio", "checkpoint-of-another-config"]
+# One error Hydra reports, one the preflight check finds (the cases above cover the rest).
+SUBPROCESS = ["unknown-option", "checkpoint-of-another-config"]
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,5 @@
-"""Config composition, validation and the command line (subprocess runs of the real app)."""
+"""Config composition, validation and the command line (``cli.main`` in this process; the
+installed command once, with the default logger)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from omegaconf import OmegaConf
 from beta_rl.errors import ConfigError
 from beta_rl.train import validate
 from cli import group_options
-from tests.conftest import compose_config, run_cli
+from tests.conftest import compose_config
 
 GROUPS = ("algo", "dist", "env", "logger", "model")
 
@@ -80,24 +81,26 @@ def test_float_budgets_with_integral_values_are_accepted():
         validate(compose_config("total_frames=1000.5"))
 
 
-SMOKE = [
-    # One multirun (one subprocess, one start-up) per group of env × dist combinations.
-    ["env=pendulum,mountaincar", "dist=beta,gaussian,tanh_normal,truncated_normal"],
-    ["env=pendulum,mountaincar", "dist=gaussian", "dist.clip=action"],
-]
+SMOKE = {
+    # One multirun per grid (Pendulum: its 200-step episodes end within the budget; MountainCar's
+    # 999-step ones are cut to 100 so that its evaluations are as short).
+    "every-dist": ["env=pendulum", "dist=beta,gaussian,tanh_normal,truncated_normal"],
+    "mountaincar": ["env=mountaincar", "dist=beta", "+env.kwargs={max_episode_steps: 100}"],
+    "gaussian-clip-action": ["env=pendulum", "dist=gaussian", "dist.clip=action"],
+}
 
 
-@pytest.mark.parametrize("grid", SMOKE, ids=["all-dists", "gaussian-clip-action"])
-def test_cli_smoke_runs_every_env_and_dist(tmp_path, grid):
+@pytest.mark.parametrize("grid", list(SMOKE.values()), ids=list(SMOKE))
+def test_cli_smoke_runs_every_env_and_dist(main, tmp_path, grid):
     sweep = tmp_path / "sweep"
-    result = run_cli(
+    result = main(
         "-m",
         "algo=ac",
         *grid,
-        "total_frames=600",
+        "total_frames=400",
         "algo.num_envs=2",
         "logger=csv",
-        "eval.interval_frames=300",
+        "eval.interval_frames=200",
         "eval.episodes=2",
         "log_interval_frames=160",
         f"hydra.sweep.dir={sweep}",
@@ -105,9 +108,8 @@ def test_cli_smoke_runs_every_env_and_dist(tmp_path, grid):
     )
     assert result.returncode == 0, result.stderr[-3000:]
     runs = sorted(p for p in sweep.iterdir() if p.is_dir())
-    n_jobs = 8 if len(grid) == 2 else 2
     summaries = [line for line in result.stdout.splitlines() if line.startswith("beta-rl: done")]
-    assert len(runs) == len(summaries) == n_jobs
+    assert len(runs) == len(summaries) == len(grid[1].split(","))
     for run in runs:
         cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
         assert any(f"run dir {run}" in line for line in summaries)
@@ -122,20 +124,23 @@ def test_cli_smoke_runs_every_env_and_dist(tmp_path, grid):
             "eval/return",
         ):
             assert key in metrics, (run, key)
-        # 300 steps per copy: Pendulum's 200-step episodes end (MountainCar's end at the goal only).
-        if cfg.env.name == "pendulum":
-            assert "train/episode_return" in metrics
+        # 200 steps per copy: Pendulum's 200-step episodes end (MountainCar's end at the goal or
+        # at the 100 steps set above).
+        assert "train/episode_return" in metrics
         assert ("policy/alpha" in metrics) == (cfg.dist.name == "beta")
         assert (run / "csv").is_dir()
-        if len(grid) == 3:
+        if "dist.clip=action" in grid:
             assert cfg.dist.clip == "action"
 
 
 @pytest.mark.parametrize("logger, produced", [("wandb", "wandb"), ("tensorboard", "tensorboard")])
-def test_cli_loggers_work_offline(cli, tmp_path, logger, produced):
-    result = cli(
-        f"logger={logger}", "total_frames=320", "eval.episodes=2", "eval.interval_frames=160"
-    )
+def test_cli_loggers_work_offline(cli, main, tmp_path, logger, produced):
+    """wandb, the default logger, through the installed command; tensorboard in this process."""
+    args = (f"logger={logger}", "total_frames=320", "eval.episodes=2", "eval.interval_frames=160")
+    if logger == "wandb":
+        result = cli(*args)
+    else:
+        result = main(*args, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     run = tmp_path / "run"
     assert (run / produced).is_dir() and any((run / produced).iterdir())
@@ -144,11 +149,11 @@ def test_cli_loggers_work_offline(cli, tmp_path, logger, produced):
         assert list((run / "wandb").glob("offline-run-*")), "wandb ran offline, no account needed"
 
 
-def test_a_failing_multirun_job_does_not_stop_the_sweep(tmp_path):
+def test_a_failing_multirun_job_does_not_stop_the_sweep(main, tmp_path):
     """seed=-1 fails validation; the jobs before and after it still run, the failure is one line,
     its traceback lands in the job's FAILED file, and the command exits with code 1."""
     sweep = tmp_path / "sweep"
-    result = run_cli(
+    result = main(
         "-m",
         "algo=ac",
         "total_frames=200",
@@ -158,7 +163,6 @@ def test_a_failing_multirun_job_does_not_stop_the_sweep(tmp_path):
         "seed=0,-1,1",
         f"hydra.sweep.dir={sweep}",
         cwd=tmp_path,
-        timeout=300,
     )
     assert result.returncode == 1, result.stderr[-2000:]
     failed = [line for line in result.stderr.splitlines() if "job failed" in line]
@@ -168,3 +172,45 @@ def test_a_failing_multirun_job_does_not_stop_the_sweep(tmp_path):
     assert (runs["1"] / "FAILED").exists() and not (runs["1"] / "learning_curve.png").exists()
     for ok in ("0", "2"):
         assert (runs[ok] / "learning_curve.png").exists()
+
+
+def test_help_names_the_tool_and_shows_examples_before_the_groups(main):
+    result = main("--help")
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("beta-rl: the Beta policy for bounded continuous control")
+    assert "powered by Hydra" not in result.stdout
+    examples, groups = (
+        lines.index("Examples:"),
+        lines.index("== Configuration groups (GROUP=OPTION) =="),
+    )
+    assert examples < groups
+    commands = [
+        line.split("#")[0].split()[1:] for line in lines[examples + 1 : groups] if "beta-rl" in line
+    ]
+    assert len(commands) >= 5
+    assert f"dist: {', '.join(group_options('dist'))}" in lines
+    # The examples' single runs compose and validate (the sweeps, `--cfg` and resume aside).
+    for args in commands:
+        if args and not any(a.startswith(("-", "resume=", "hydra.")) for a in args):
+            validate(compose_config(*args))
+
+
+@pytest.mark.parametrize(
+    "args, line",
+    [
+        (["foo=["], "foo=[: no viable alternative at input '['; allowed: Hydra's override grammar"),
+        (["--cfg", "job", "dist=nope"], "dist=nope is not an option; allowed: "),
+        (["-m", "foo=1,2"], "foo=1: no such config key; to add a new one write +foo=1"),
+        (["algo.lr_actor=${nope}"], "algo.lr_actor: Interpolation key 'nope' not found"),
+    ],
+    ids=["override-syntax", "cfg-flag", "key-in-a-sweep", "interpolation"],
+)
+def test_hydras_errors_become_one_line_and_leave_no_directory(main, tmp_path, args, line):
+    """Hydra reports these; the CLI maps its exception to one line, exit code 2, and a sweep
+    that fails to compose leaves no sweep directory behind."""
+    result = main(*args, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    lines = [x for x in result.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"beta-rl: error: {line}"), result.stderr
+    assert list(tmp_path.iterdir()) == []

@@ -5,14 +5,14 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import beta_rl.conf as conf
 import pytest
 from omegaconf import OmegaConf
 
+import beta_rl.conf as conf
 from beta_rl.report import report
 from beta_rl.train import validate
 from cli import group_options
-from tests.conftest import compose_config, run_cli
+from tests.conftest import compose_config
 
 PRESETS = {
     "fig4_1": (
@@ -74,10 +74,10 @@ def test_acer_presets_draw_the_learning_rate_log_uniformly_from_the_seed():
     assert len(set(rates)) == len(rates)
 
 
-def test_a_quick_preset_sweep_runs_and_reports(tmp_path):
+def test_a_quick_preset_sweep_runs_and_reports(main, tmp_path):
     """fig4_1 at experiment.scale=quick, cut to one task and one seed (2 jobs), then the report."""
     sweep = tmp_path / "sweep"
-    result = run_cli(
+    result = main(
         "-m",
         "+experiment=fig4_1",
         "experiment.scale=quick",
@@ -88,7 +88,6 @@ def test_a_quick_preset_sweep_runs_and_reports(tmp_path):
         "hydra.sweeper.params.seed=0",
         f"hydra.sweep.dir={sweep}",
         cwd=tmp_path,
-        timeout=600,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     runs = sorted(p for p in sweep.iterdir() if p.is_dir())
@@ -116,9 +115,9 @@ def test_tuned_defaults_follow_the_algo_env_dist_choice_and_yield_to_overrides()
     assert "lr_actor" not in compose_config("algo=trpo").algo
 
 
-def test_tuning_table_picks_the_best_mean_final_return(tmp_path):
+def test_tuning_table_picks_the_best_mean_final_return(main, tmp_path):
     sweep = tmp_path / "sweep"
-    result = run_cli(
+    result = main(
         "-m",
         "algo.lr_actor=0.1,0.000001",
         "seed=100",

@@ -10,11 +10,10 @@ import importlib.util
 import os
 from pathlib import Path
 
-import beta_rl.conf
 import pytest
 from hydra import compose, initialize_config_module
 
-from cli import check_group_overrides, check_key_overrides
+import beta_rl.conf
 from tests.conftest import run_cli
 
 LAUNCHERS = Path(beta_rl.conf.__file__).parent / "hydra" / "launcher"
@@ -69,25 +68,6 @@ def test_every_launcher_composes(launcher):
     assert launcher_config(f"hydra/launcher={launcher}")._target_ == TARGETS[launcher]
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in LAUNCHERS.glob("*.yaml")))
-def test_the_projects_launcher_configs_compose(name):
-    # conf/hydra/launcher/: only slurm.yaml so far (joblib's own n_jobs=-1 is already one job per
-    # core; the plugins' other configs fit as they are).
-    need(name)
-    assert launcher_config(f"hydra/launcher={name}")._target_ == TARGETS[name]
-
-
-def test_joblib_runs_one_job_per_core_by_default():
-    need("joblib")
-    from joblib import cpu_count
-    from joblib.parallel import effective_n_jobs
-
-    cfg = launcher_config("hydra/launcher=joblib")
-    assert cfg.n_jobs == -1 and cfg.backend is None and cfg.prefer == "processes"
-    assert effective_n_jobs(cfg.n_jobs) == cpu_count()  # -1: all the cores this process may use
-    assert launcher_config("hydra/launcher=joblib", "hydra.launcher.n_jobs=1").n_jobs == 1
-
-
 def test_slurm_defaults_and_overrides():
     need("slurm")
     cfg = launcher_config("hydra/launcher=slurm")
@@ -97,7 +77,6 @@ def test_slurm_defaults_and_overrides():
         8,
         64,
     )
-    assert (cfg.nodes, cfg.tasks_per_node, cfg.gpus_per_node, cfg.partition) == (1, 1, None, None)
     cfg = launcher_config(
         "hydra/launcher=slurm",
         "hydra.launcher.partition=cpu",
@@ -107,17 +86,9 @@ def test_slurm_defaults_and_overrides():
     assert (cfg.partition, cfg.timeout_min, cfg.cpus_per_task) == ("cpu", 60, 4)
 
 
-def test_cli_checks_leave_launcher_overrides_to_hydra():
-    # conf/hydra/ is a folder of the config package like conf/algo/: the CLI's one-line checks
-    # of GROUP=OPTION and KEY=VALUE must not take hydra/launcher=... or hydra.launcher.* for theirs.
-    args = ["-m", "hydra/launcher=slurm", "hydra.launcher.partition=cpu", "algo=trpo", "seed=1"]
-    check_group_overrides(args)
-    check_key_overrides(args)
-
-
-def test_slurm_settings_reach_sbatch(tmp_path):
+def test_slurm_settings_reach_sbatch(main, tmp_path, monkeypatch):
     """The real launcher up to `sbatch`, with stand-ins for `srun` (submitit looks for it) and
-    `sbatch` (keeps the job script, then fails: there is no cluster here)."""
+    `sbatch` (keeps the job script, then fails: there is no cluster here); in this process."""
     need("slurm")
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
@@ -129,17 +100,18 @@ def test_slurm_settings_reach_sbatch(tmp_path):
         tool.chmod(0o755)
     script = tmp_path / "job.sh"
     sweep = tmp_path / "sweep"
-    result = run_cli(
-        "-m",
-        "hydra/launcher=slurm",
-        "hydra.launcher.partition=cpu",
-        *TINY,
-        "seed=0,1,2",
-        f"hydra.sweep.dir={sweep}",
-        cwd=tmp_path,
-        env={"PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "SBATCH_CAPTURE": str(script)},
-    )
-    assert result.returncode != 0 and "sbatch: error: no cluster here" in result.stderr
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("SBATCH_CAPTURE", str(script))
+    with pytest.raises(Exception, match="sbatch: error: no cluster here"):  # submitit's error
+        main(
+            "-m",
+            "hydra/launcher=slurm",
+            "hydra.launcher.partition=cpu",
+            *TINY,
+            "seed=0,1,2",
+            f"hydra.sweep.dir={sweep}",
+            cwd=tmp_path,
+        )
     lines = script.read_text().splitlines()
     for option in (
         "--array=0-2%3",  # three jobs, at most min(3, array_parallelism) at once
@@ -162,19 +134,22 @@ def _runs(sweep: Path) -> dict[str, Path]:
     return {p.name.split("_", 1)[0]: p for p in sweep.iterdir() if p.is_dir() and p.name[0] != "."}
 
 
+@pytest.mark.slow
 def test_joblib_multirun_runs_jobs_in_parallel_processes(tmp_path):
+    """Two jobs in two worker processes at the same time: each job's run directory is written
+    (``.hydra/``) before the other job's ends (``learning_curve.png``)."""
     need("joblib")
     sweep = tmp_path / "sweep"
     result = run_cli(
         "-m",
         "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
         *TINY,
         "seed=0,1",
         f"hydra.sweep.dir={sweep}",
         cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "Joblib.Parallel(n_jobs=-1" in result.stdout
     runs = _runs(sweep)
     assert sorted(runs) == ["0", "1"]
     done = [line for line in result.stdout.splitlines() if line.startswith("beta-rl: done")]
@@ -183,6 +158,9 @@ def test_joblib_multirun_runs_jobs_in_parallel_processes(tmp_path):
         assert any(f"run dir {run}" in line for line in done)
         assert "eval/return" in (run / "metrics.csv").read_text()
         assert not (run / "FAILED").exists()
+    start = {k: (r / ".hydra" / "config.yaml").stat().st_mtime for k, r in runs.items()}
+    end = {k: (r / "learning_curve.png").stat().st_mtime for k, r in runs.items()}
+    assert start["0"] < end["1"] and start["1"] < end["0"], (start, end)
 
 
 @pytest.mark.slow

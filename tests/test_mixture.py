@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import compose_config, run_cli  # pytest puts tests/ on sys.path
+from conftest import compose_config  # pytest puts tests/ on sys.path
 from scipy import integrate, special, stats
 from tensordict import TensorDict
 from torch import nn
@@ -410,8 +410,10 @@ def test_acer_refuses_the_mixture():
         validate(compose_config(f"algo={algo}", "dist=beta_mixture"))
 
 
-def test_cli_bad_components_is_one_line_with_exit_code_2(cli):
-    result = cli("dist=beta_mixture", "dist.components=0", "total_frames=10")
+def test_cli_bad_components_is_one_line_with_exit_code_2(main, tmp_path):
+    result = main(
+        "dist=beta_mixture", "dist.components=0", "total_frames=10", f"hydra.run.dir={tmp_path}/run"
+    )
     assert result.returncode == 2, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert lines == ["beta-rl: error: dist.components=0: must be an integer >= 1"], result.stderr
@@ -443,9 +445,9 @@ def test_cli_bad_components_is_one_line_with_exit_code_2(cli):
     ],
     ids=["ac-pendulum", "trpo-inverted_pendulum"],
 )
-def test_cli_runs_with_the_mixture(tmp_path, args):
+def test_cli_runs_with_the_mixture(main, tmp_path, args):
     run = tmp_path / "run"
-    result = run_cli("dist=beta_mixture", "logger=csv", *args, f"hydra.run.dir={run}", cwd=tmp_path)
+    result = main("dist=beta_mixture", "logger=csv", *args, f"hydra.run.dir={run}", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert any(line.startswith("beta-rl: done") for line in result.stdout.splitlines())
     metrics = (run / "metrics.csv").read_text()

@@ -345,6 +345,7 @@ def test_make_env_builds_the_batched_task_and_checks_its_kwargs():
         make_env(bad, num_envs=1, seed=0)
 
 
+@pytest.mark.slow
 def test_acer_and_trpo_run_end_to_end_on_atv(tmp_path):
     """`beta-rl algo=acer dist=beta env=atv replay_ratio=4` and `beta-rl algo=trpo env=atv`
     (tiny budgets) train, evaluate, checkpoint and save an evaluation GIF."""
@@ -384,16 +385,19 @@ def test_acer_and_trpo_run_end_to_end_on_atv(tmp_path):
     assert out.stat().st_size > 10_000
 
 
-def test_atv_config_errors(tmp_path):
+def test_atv_config_errors():
+    """What a run checks before it writes anything (preflight), and the networks' own check."""
+    from beta_rl.models import Networks
+    from beta_rl.train import preflight
+
     for args, match in (
         (("algo=ac", "env=atv"), "algo=ac with env=atv"),
-        (("algo=trpo", "env=pendulum", "model=conv"), "model=conv needs an image"),
-        (
-            ("algo=acer", "env=atv", "env.kwargs.map=nowhere.npy", "total_frames=100"),
-            "no such file",
-        ),
+        (("algo=acer", "env=atv", "env.kwargs.map=nowhere.npy"), "nowhere.npy: no such file"),
     ):
-        result = run_cli(*args, "logger=none", cwd=tmp_path, timeout=300)
-        assert result.returncode == 2, (args, result.stderr[-2000:])
-        last = result.stderr.strip().splitlines()[-1]
-        assert match in last and "Traceback" not in result.stderr
+        with pytest.raises(ConfigError, match=match):
+            preflight(compose_config(*args, "logger=none"))
+    cfg = compose_config("algo=trpo", "env=pendulum", "model=conv")
+    env = make_env(cfg.env, num_envs=1, seed=0)
+    with pytest.raises(ConfigError, match="model=conv needs an image"):
+        Networks(cfg.model, env.observation_spec)
+    env.close()

@@ -10,12 +10,12 @@ import numpy as np
 
 from beta_rl.loggers import read_metrics
 from beta_rl.report import bootstrap_ci, export_curves, final_return, find_runs, iqm, report
-from tests.conftest import run_cli
 
 
-def test_sweep_then_report_agrees_with_the_runs(tmp_path):
+def test_sweep_then_report_agrees_with_the_runs(main, tmp_path):
+    """The sweep in this process (cli.main), the report through its installed command."""
     sweep = tmp_path / "sweep"
-    result = run_cli(
+    result = main(
         "-m",
         "dist=beta,gaussian",
         "seed=0,1",
