@@ -34,7 +34,6 @@ import signal
 import sys
 import traceback
 from collections.abc import Iterator
-from importlib import resources
 from pathlib import Path
 
 import hydra
@@ -63,12 +62,6 @@ _NEW_SWEEP_DIR: Path | None = None  # the folder this launch's sweep created (se
 def _fail(message: str) -> None:
     print(f"beta-rl: error: {message}", file=sys.stderr)
     sys.exit(2)
-
-
-def group_options(group: str) -> list[str]:
-    """The options of a config group, from the packaged ``conf/`` folder."""
-    folder = resources.files(CONFIG_PACKAGE) / group
-    return sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
 def one_line(err: Exception) -> str:

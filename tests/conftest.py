@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+from importlib import resources
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,12 @@ def compose_config(*overrides: str):
     """The config ``beta-rl`` would build for these command-line overrides."""
     with initialize_config_module("beta_rl.conf", version_base=None):
         return compose("config", overrides=list(overrides))
+
+
+def group_options(group: str) -> list[str]:
+    """The options of a config group, from the packaged ``conf/`` folder."""
+    folder = resources.files("beta_rl.conf") / group
+    return sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
 def beta_rl_command() -> list[str]:

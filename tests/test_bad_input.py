@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from cli import group_options
-from tests.conftest import run_cli
+from tests.conftest import group_options, run_cli
 
 # The finished run every case is pointed at.
 TRPO = ["algo=trpo", "algo.num_workers=1", "algo.envs_per_worker=2", "algo.frames_per_batch=200"]

@@ -8,8 +8,7 @@ from omegaconf import OmegaConf
 
 from beta_rl.errors import ConfigError
 from beta_rl.train import validate
-from cli import group_options
-from tests.conftest import compose_config
+from tests.conftest import compose_config, group_options
 
 GROUPS = ("algo", "dist", "env", "logger", "model")
 

@@ -11,8 +11,7 @@ from omegaconf import OmegaConf
 import beta_rl.conf as conf
 from beta_rl.report import report
 from beta_rl.train import validate
-from cli import group_options
-from tests.conftest import compose_config
+from tests.conftest import compose_config, group_options
 
 PRESETS = {
     "fig4_1": (

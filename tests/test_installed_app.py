@@ -62,3 +62,8 @@ def test_non_editable_install_finds_its_configs(tmp_path):
         env=env,
     )
     assert bad.returncode == 2 and "env=nope is not an option; allowed: ant," in bad.stderr
+    # conf/hydra/help/ is packaged: the help names the tool, not Hydra.
+    help_ = subprocess.run(
+        [str(venv / "bin" / "beta-rl"), "--help"], cwd=work, capture_output=True, text=True, env=env
+    )
+    assert help_.returncode == 0 and help_.stdout.startswith("beta-rl: the Beta policy"), help_
