@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -189,6 +190,21 @@ def test_bad_input_gets_one_line_exit_code_2_and_loses_nothing(
         cli.main()
     out = capsys.readouterr()
     _assert_one_line_error(exit_.value.code, out.out, out.err, expected)
+    assert _digest(run) == before
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="beta_rl.train.preflight does not yet check the model against the observation spec "
+    "(Networks raises it once the run directory is written)",
+)
+def test_a_model_that_does_not_fit_the_observations_loses_nothing(finished_run, main, tmp_path):
+    run = tmp_path / "run"  # a copy: while this fails, it writes into the run it is pointed at
+    shutil.copytree(finished_run["run"], run)
+    before = _digest(run)
+    result = main("algo=trpo", "model=conv", f"hydra.run.dir={run}", cwd=tmp_path)
+    expected = "model=conv needs an image observation (env=atv); allowed: model=mlp"
+    _assert_one_line_error(result.returncode, result.stdout, result.stderr, expected)
     assert _digest(run) == before
 
 
