@@ -17,10 +17,11 @@ a job that fails (a bad value in one combination, a crash) is reported in one li
 written to ``<run_dir>/FAILED``, and the sweep goes on; the command then exits with code 1 and a
 line naming the failed jobs.
 
-Hydra composes the config once per launch and reports what it cannot compose (an unknown option,
-key or override syntax); :func:`main` turns its exception into one line. The :class:`Preflight`
-callback checks a single run's values (:func:`beta_rl.train.preflight`) before Hydra creates or
-rewrites the run directory, and a sweep's group options before Hydra creates the sweep directory.
+The CLI composes nothing itself and reads no command line: Hydra composes the config (for the
+run, after a probe of ``hydra.mode`` inside ``hydra.main``; and per job of a sweep) and raises what it cannot compose (an unknown option, key or
+override syntax), which :func:`main` prints as one line. The :class:`Preflight` callback checks a
+single run (:func:`beta_rl.train.preflight`) before Hydra creates or rewrites its run directory;
+a sweep that Hydra cannot compose leaves no sweep directory behind.
 """
 
 from __future__ import annotations
