@@ -1,4 +1,5 @@
-"""Shared fixtures: config composition with Hydra's compose API, and the installed CLI."""
+"""Shared fixtures: config composition with Hydra's compose API, the CLI in this process
+(``main``: most CLI tests) and the installed command (``cli``, ``run_cli``: a handful)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+from importlib import resources
 from pathlib import Path
 
 import pytest
@@ -24,6 +26,12 @@ def compose_config(*overrides: str):
     """The config ``beta-rl`` would build for these command-line overrides."""
     with initialize_config_module("beta_rl.conf", version_base=None):
         return compose("config", overrides=list(overrides))
+
+
+def group_options(group: str) -> list[str]:
+    """The options of a config group, from the packaged ``conf/`` folder."""
+    folder = resources.files("beta_rl.conf") / group
+    return sorted(p.name[: -len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
 def beta_rl_command() -> list[str]:
@@ -61,5 +69,27 @@ def cli(tmp_path):
 
     def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
         return run_cli(*args, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path, timeout=timeout)
+
+    return _run
+
+
+@pytest.fixture
+def main(capsys, monkeypatch):
+    """Run ``beta-rl ARGS`` in this process: :func:`cli.main`, the console script's own code,
+    without a start-up of Python, torch and Hydra per call. Returns what a subprocess would."""
+    import cli
+
+    def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+        if cwd is not None:
+            monkeypatch.chdir(cwd)
+        monkeypatch.setattr(sys, "argv", ["beta-rl", *args])
+        capsys.readouterr()
+        try:
+            cli.main()
+            code = 0
+        except SystemExit as exit_:
+            code = exit_.code if isinstance(exit_.code, int) else (exit_.code is not None)
+        out = capsys.readouterr()
+        return subprocess.CompletedProcess(["beta-rl", *args], code, out.out, out.err)
 
     return _run

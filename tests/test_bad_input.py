@@ -5,6 +5,8 @@ with code 2, show no traceback, and leave every file of that run as it was."""
 from __future__ import annotations
 
 import hashlib
+import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -12,8 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from cli import group_options
-from tests.conftest import run_cli
+from tests.conftest import group_options, run_cli
 
 # The finished run every case is pointed at.
 TRPO = ["algo=trpo", "algo.num_workers=1", "algo.envs_per_worker=2", "algo.frames_per_batch=200"]
@@ -116,17 +117,19 @@ def _digest(folder: Path) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory) -> dict[str, Path]:
     """A finished TRPO run (metrics, checkpoints, .hydra record) and some bad files."""
+    import cli
+
     root = tmp_path_factory.mktemp("bad_input")
     run = root / "run"
-    result = run_cli(
-        *TRPO,
-        "total_frames=400",
-        "logger=csv",
-        "eval.episodes=1",
-        f"hydra.run.dir={run}",
-        cwd=root,
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
+    argv, cwd = sys.argv, os.getcwd()
+    sys.argv = ["beta-rl", *TRPO, "total_frames=400", "logger=csv", "eval.episodes=1"]
+    sys.argv.append(f"hydra.run.dir={run}")
+    os.chdir(root)
+    try:
+        cli.main()  # in this process, as the cases below: no start-up
+    finally:
+        sys.argv = argv
+        os.chdir(cwd)
     ckpt = run / "checkpoints" / "last.pt"
     truncated = root / "truncated.pt"
     truncated.write_bytes(ckpt.read_bytes()[:1000])
@@ -190,7 +193,23 @@ def test_bad_input_gets_one_line_exit_code_2_and_loses_nothing(
     assert _digest(run) == before
 
 
-SUBPROCESS = ["unknown-option", "negative-replay-ratio", "checkpoint-of-another-config"]
+@pytest.mark.xfail(
+    strict=True,
+    reason="beta_rl.train.preflight does not yet check the model against the observation spec "
+    "(Networks raises it once the run directory is written)",
+)
+def test_a_model_that_does_not_fit_the_observations_loses_nothing(finished_run, main, tmp_path):
+    run = tmp_path / "run"  # a copy: while this fails, it writes into the run it is pointed at
+    shutil.copytree(finished_run["run"], run)
+    before = _digest(run)
+    result = main("algo=trpo", "model=conv", f"hydra.run.dir={run}", cwd=tmp_path)
+    expected = "model=conv needs an image observation (env=atv); allowed: model=mlp"
+    _assert_one_line_error(result.returncode, result.stdout, result.stderr, expected)
+    assert _digest(run) == before
+
+
+# One error Hydra reports, one the preflight check finds (the cases above cover the rest).
+SUBPROCESS = ["unknown-option", "checkpoint-of-another-config"]
 
 
 @pytest.mark.parametrize(
