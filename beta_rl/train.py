@@ -117,6 +117,7 @@ def preflight(cfg: DictConfig, run_dir: str | Path | None = None) -> dict[str, A
     env = make_env(cfg.env, num_envs=1)
     try:
         action_bounds(env.action_spec_unbatched, cfg.dist.name)  # the dist fits the actions
+        algorithm_class(cfg).check_env(cfg, env)  # e.g. the model fits the observations
     finally:
         env.close()
     return state

@@ -27,6 +27,7 @@ TINY = (
 )
 
 
+@pytest.mark.slow  # a 12-job sweep: make test-all
 def test_acer_smoke_grid(tmp_path):
     """{beta, gaussian} × {pendulum, inverted_pendulum} × replay_ratio {0, 0.25, 4}: one multirun."""
     sweep = tmp_path / "sweep"

@@ -193,11 +193,6 @@ def test_bad_input_gets_one_line_exit_code_2_and_loses_nothing(
     assert _digest(run) == before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="beta_rl.train.preflight does not yet check the model against the observation spec "
-    "(Networks raises it once the run directory is written)",
-)
 def test_a_model_that_does_not_fit_the_observations_loses_nothing(finished_run, main, tmp_path):
     run = tmp_path / "run"  # a copy: while this fails, it writes into the run it is pointed at
     shutil.copytree(finished_run["run"], run)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import beta_rl.conf as conf
 import pytest
 from omegaconf import OmegaConf
 
-import beta_rl.conf as conf
 from beta_rl.report import report
 from beta_rl.train import validate
 from tests.conftest import compose_config, group_options

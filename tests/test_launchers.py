@@ -10,10 +10,10 @@ import importlib.util
 import os
 from pathlib import Path
 
+import beta_rl.conf
 import pytest
 from hydra import compose, initialize_config_module
 
-import beta_rl.conf
 from tests.conftest import run_cli
 
 LAUNCHERS = Path(beta_rl.conf.__file__).parent / "hydra" / "launcher"

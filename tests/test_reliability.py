@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -81,9 +80,9 @@ def test_a_nan_stops_the_run_naming_the_iteration_and_the_last_good_checkpoint(t
     assert 0 < state["frames"] <= 2 * NAN_AFTER + 100
 
 
-def test_the_cli_reports_divergence_in_one_line_with_exit_code_3(tmp_path):
-    """The real command line (its process registers the NaN task first, then runs cli.main)."""
-    args = [
+def test_the_cli_reports_divergence_in_one_line_with_exit_code_3(tmp_path, main):
+    """cli.main, in this process (which registered the NaN task when it imported this module)."""
+    result = main(
         "algo=ac",
         "env.id=NaNRewardPendulum-v0",
         "algo.num_envs=2",
@@ -91,13 +90,7 @@ def test_the_cli_reports_divergence_in_one_line_with_exit_code_3(tmp_path):
         "logger=none",
         "eval.episodes=1",
         f"hydra.run.dir={tmp_path / 'run'}",
-    ]
-    code = (
-        "import sys; import tests.test_reliability; import cli; "
-        f"sys.argv = ['beta-rl', *{args!r}]; cli.main()"
-    )
-    result = subprocess.run(
-        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300
+        cwd=tmp_path,
     )
     assert result.returncode == 3, result.stderr[-2000:]
     last = result.stderr.strip().splitlines()[-1]
@@ -173,6 +166,7 @@ KILL = {
 }
 
 
+@pytest.mark.slow  # a real process killed mid-run, then rerun: make test-all
 @pytest.mark.parametrize("algo", sorted(KILL))
 def test_a_run_killed_with_sigkill_resumes_to_its_budget(tmp_path, algo):
     """Kill a run mid-training (SIGKILL), rerun the same command with resume=auto: it ends at its

@@ -60,6 +60,10 @@ class ActorCritic(Algorithm):
     """§4.1's actor-critic: one SGD step of actor and critic per step of the ``num_envs`` copies."""
 
     @staticmethod
+    def check_env(cfg: DictConfig, env) -> None:
+        """None: the RBF features take any state vector; ``model`` is not used."""
+
+    @staticmethod
     def validate(cfg: DictConfig) -> None:
         if checks.get(cfg, "env.id") == OFFROAD_ID:
             raise ConfigError(

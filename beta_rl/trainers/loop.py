@@ -31,6 +31,7 @@ from tensordict import TensorDictBase
 from beta_rl.checkpoint import LAST, restore_training, save_training
 from beta_rl.envs import make_env, max_episode_steps
 from beta_rl.errors import ConfigError, TrainingDiverged
+from beta_rl.models import Networks
 from beta_rl.trainers import common
 from beta_rl.trainers.common import (
     GracefulStop,
@@ -85,6 +86,12 @@ class Algorithm:
     def validate(cfg: DictConfig) -> None:
         """Check this algorithm's ``algo`` keys (and the tasks or distributions it cannot serve)
         with one-line :class:`~beta_rl.errors.ConfigError`\\ s, before anything is built."""
+
+    @staticmethod
+    def check_env(cfg: DictConfig, env) -> None:
+        """Checks against the task (``env``: one copy, built by ``preflight`` before anything is
+        written). By default: the config's ``model`` fits the observations."""
+        Networks(cfg.model, env.observation_spec)
 
     def make_collector(self, total_frames: int, seed: int):
         """The collector of ``total_frames`` frames in batches of :attr:`frames_per_batch`:
