@@ -20,27 +20,42 @@ per run): the terrain, the path driven and the vehicle at the end.
 from __future__ import annotations
 
 import argparse
+import csv
+import json
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
 from matplotlib.ticker import EngFormatter
 from omegaconf import OmegaConf
+from scipy.stats import trim_mean
 
 from beta_rl.loggers import read_metrics
 
 __all__ = [
-    "aggregate",
+    "TIANSHOU_TRPO_1M",
+    "Curve",
+    "Group",
+    "aggregate_over_tasks",
     "atv_rollouts",
     "bootstrap_ci",
+    "compare",
+    "csv_curves",
     "export_curves",
     "find_runs",
     "iqm",
+    "load_curves",
     "plot_learning_curve",
+    "preset_thresholds",
     "report",
+    "report_table",
+    "summarize",
+    "sweep_curves",
     "tuning",
 ]
 
@@ -71,24 +86,76 @@ def plot_learning_curve(run_dir: str | Path, title: str = "") -> Path:
     return out
 
 
-def aggregate(
-    run_dirs: Sequence[str | Path], metric: str = "eval/return", grid: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean and standard deviation over runs of one metric, interpolated on a common frame grid.
+#: Tianshou's TRPO benchmark on the same three tasks (MuJoCo v4, 1M environment steps, 10 seeds):
+#: the max over evaluations of the mean curve within the budget, ± 1 std over seeds. Source: the
+#: TRPO table of Tianshou's MuJoCo benchmark, examples/mujoco/README.md of
+#: https://github.com/thu-ml/tianshou ("TRPO": Humanoid 810.1 ± 126.1, InvertedDoublePendulum
+#: 8435.2 ± 1073.3, InvertedPendulum 1000.0 ± 0.0), as issue 15 quotes it.
+TIANSHOU_TRPO_1M: dict[str, tuple[float, float]] = {
+    "humanoid": (810.0, 126.0),
+    "inverted_double_pendulum": (8435.0, 1073.0),
+    "inverted_pendulum": (1000.0, 0.0),
+}
 
-    Returns:
-        ``(frames, mean, std)``; the grid defaults to the first run's logged frames, cut to the
-        shortest run.
-    """
-    curves = []
-    for d in run_dirs:
-        x, y = zip(*read_metrics(d)[metric], strict=True)
-        curves.append((np.asarray(x, float), np.asarray(y, float)))
-    if grid is None:
-        end = min(c[0][-1] for c in curves)
-        grid = curves[0][0][curves[0][0] <= end]
-    values = np.stack([np.interp(grid, x, y) for x, y in curves])
-    return grid, values.mean(0), values.std(0)
+#: IQM only from this many runs on: with 3 the 25% trimmed mean trims nothing (it is the mean).
+MIN_RUNS_IQM = 4
+#: Bootstrap replications of every interval (rliable's stratified bootstrap, percentile, 95%);
+#: ``--reps``. 2,000 keeps a 10-seed Pendulum report to seconds; rliable's default is 50,000.
+REPS = 2000
+#: A run's final return: the mean of its last this many evaluations within the budget.
+LAST = 3
+
+
+@dataclass
+class Curve:
+    """One run's evaluation curve and what groups it (a sweep's run, or a curves CSV's rows)."""
+
+    panel: str  # the env's name, or ``key=value`` of ``--panel key``
+    label: str  # the group: the run's overrides minus seed, the panel key and the shared ones
+    seed: int
+    algo: str
+    env: str
+    dist: str  # the distribution's name (beta, gaussian, ...)
+    frames: np.ndarray
+    values: np.ndarray
+    threshold: float | None = None  # the run config's experiment.thresholds.<env>, if any
+
+
+def _labels(items: Sequence[tuple[str, dict[str, str]]], panel: str) -> list[str]:
+    """A label per ``(panel value, overrides)``: the overrides minus ``seed``, ``env``, the panel
+    key and every override that all items of the same panel value share."""
+    shared: dict[str, set] = {}
+    for key, overrides in items:
+        pairs = set(overrides.items())
+        shared[key] = shared[key] & pairs if key in shared else pairs
+    return [
+        " ".join(
+            f"{k}={v}"
+            for k, v in overrides.items()
+            if k not in ("seed", "env", panel) and (k, v) not in shared[key]
+        )
+        or "runs"
+        for key, overrides in items
+    ]
+
+
+def _panel_key(panel: str, env: str, overrides: dict[str, str], where: object) -> str:
+    if panel == "env":
+        return env
+    if panel in overrides:
+        return f"{panel}={overrides[panel]}"
+    raise KeyError(f"--panel {panel}: not an override of {where}")
+
+
+def _finished_runs(sweep_dir: str | Path) -> list[tuple[Path, dict[str, str]]]:
+    runs = []
+    for overrides_file in sorted(Path(sweep_dir).glob("**/.hydra/overrides.yaml")):
+        run = overrides_file.parent.parent
+        if not (run / "learning_curve.png").exists():
+            print(f"beta-rl-report: skipping unfinished run {run}", file=sys.stderr)
+            continue
+        runs.append((run, dict(o.split("=", 1) for o in OmegaConf.load(overrides_file))))
+    return runs
 
 
 def find_runs(sweep_dir: str | Path, panel: str = "env") -> dict[str, dict[str, list[Path]]]:
@@ -99,54 +166,450 @@ def find_runs(sweep_dir: str | Path, panel: str = "env") -> dict[str, dict[str, 
     override key shared by the sweep (e.g. ``replay_ratio``). The label is the run's overrides
     minus ``seed``, the panel key and every override all runs of that panel share.
     """
-    runs = []
-    for overrides_file in sorted(Path(sweep_dir).glob("**/.hydra/overrides.yaml")):
-        run = overrides_file.parent.parent
-        if not (run / "learning_curve.png").exists():
-            print(f"beta-rl-report: skipping unfinished run {run}", file=sys.stderr)
-            continue
-        overrides = dict(o.split("=", 1) for o in OmegaConf.load(overrides_file))
-        if panel == "env":
-            key = OmegaConf.load(run / ".hydra" / "config.yaml").env.name
-        elif panel in overrides:
-            key = f"{panel}={overrides[panel]}"
-        else:
-            raise KeyError(f"--panel {panel}: not an override of {run}")
-        runs.append((run, key, overrides))
-    by_env: dict[str, list[tuple[Path, dict[str, str]]]] = defaultdict(list)
-    for run, env, overrides in runs:
-        by_env[env].append((run, overrides))
+    runs = _finished_runs(sweep_dir)
+    keys = [
+        _panel_key(panel, OmegaConf.load(r / ".hydra" / "config.yaml").env.name, o, r)
+        for r, o in runs
+    ]
     groups: dict[str, dict[str, list[Path]]] = {}
-    for env, env_runs in by_env.items():
-        shared = set.intersection(*(set(o.items()) for _, o in env_runs))
-        groups[env] = defaultdict(list)
-        for run, overrides in env_runs:
-            label = " ".join(
-                f"{k}={v}"
-                for k, v in overrides.items()
-                if k not in ("seed", "env", panel) and (k, v) not in shared
-            )
-            groups[env][label or "runs"].append(run)
-        groups[env] = dict(groups[env])
+    labels = _labels(list(zip(keys, (o for _, o in runs), strict=True)), panel)
+    for (run, _), key, label in zip(runs, keys, labels, strict=True):
+        groups.setdefault(key, {}).setdefault(label, []).append(run)
     return groups
 
 
-def iqm(values: np.ndarray) -> float:
-    """The interquartile mean: the mean of the middle 50% (scipy's 25% trimmed mean)."""
-    from scipy.stats import trim_mean
+def sweep_curves(sweep_dir: str | Path, metric: str = "eval/return", panel: str = "env"):
+    """The ``metric`` curve of every finished run under ``sweep_dir``, labelled as
+    :func:`find_runs` groups them."""
+    runs = _finished_runs(sweep_dir)
+    items, curves = [], []
+    for run, overrides in runs:
+        cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
+        x, y = zip(*read_metrics(run)[metric], strict=True)
+        threshold = OmegaConf.select(cfg, f"experiment.thresholds.{cfg.env.name}", default=None)
+        key = _panel_key(panel, cfg.env.name, overrides, run)
+        items.append((key, overrides))
+        curves.append(
+            Curve(
+                key, "", int(cfg.seed), cfg.algo.name, cfg.env.name, cfg.dist.name,
+                np.asarray(x, float), np.asarray(y, float),
+                None if threshold is None else float(threshold),
+            )
+        )  # fmt: skip
+    for curve, label in zip(curves, _labels(items, panel), strict=True):
+        curve.label = label
+    return curves
 
-    return float(trim_mean(np.asarray(values, float), 0.25))
+
+def csv_curves(path: str | Path, panel: str = "env") -> list[Curve]:
+    """The curves of a compact CSV written by :func:`export_curves` (``--curves``).
+
+    With its ``overrides`` column the groups are those of the sweep it came from; a file without
+    it (written before that column) is grouped by ``algo`` and ``dist`` (with the Gaussian's
+    options, e.g. ``dist=gaussian[clip=env;sigma=softplus;sigma_init=0.8]``).
+    """
+    runs: dict[tuple, list[tuple[int, float]]] = {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            key = (row["algo"], row["env"], row["dist"], int(row["seed"]), row.get("overrides"))
+            runs.setdefault(key, []).append((int(row["frames"]), float(row["value"])))
+    if not runs:
+        raise FileNotFoundError(f"no curves in {path}")
+    items, curves = [], []
+    for (algo, env, dist, seed, overrides), points in runs.items():
+        if overrides:
+            ov = dict(o.split("=", 1) for o in json.loads(overrides))
+        else:
+            ov = {"algo": algo, "dist": dist}
+        key = _panel_key(panel, env, ov, path)
+        items.append((key, ov))
+        x, y = zip(*sorted(points), strict=True)
+        name = dist.split("[", 1)[0]
+        curves.append(Curve(key, "", seed, algo, env, name, np.array(x, float), np.array(y, float)))
+    for curve, label in zip(curves, _labels(items, panel), strict=True):
+        curve.label = label
+    return curves
+
+
+@cache
+def preset_thresholds() -> dict[tuple[str, str], float]:
+    """``{(algo, env): threshold}`` from the presets' ``experiment.thresholds`` (conf/experiment/),
+    for curves whose run config has none (a curves CSV, a sweep run before they were fixed). A
+    preset's algorithm is its ``override /algo``; two presets that disagree give none."""
+    from beta_rl import conf
+
+    found: dict[tuple[str, str], set[float]] = defaultdict(set)
+    for path in sorted((Path(conf.__file__).parent / "experiment").glob("*.yaml")):
+        preset = OmegaConf.load(path)
+        algo = next(
+            (d["override /algo"] for d in preset.get("defaults", []) if "override /algo" in d),
+            None,
+        )
+        thresholds = OmegaConf.select(preset, "experiment.thresholds", default=None) or {}
+        for env, value in thresholds.items():
+            found[(algo, env)].add(float(value))
+    return {k: v.pop() for k, v in found.items() if len(v) == 1}
+
+
+def _cut(curve: Curve, budget: float) -> tuple[np.ndarray, np.ndarray]:
+    keep = curve.frames <= budget
+    return curve.frames[keep], curve.values[keep]
+
+
+def _bootstrap(scores, func, reps: int) -> tuple[np.ndarray, np.ndarray]:
+    """rliable's stratified bootstrap (percentile, 95%) of ``func`` over runs.
+
+    ``scores`` is a ``num_runs × num_tasks (× ...)`` matrix, or a list of them for a statistic of
+    several independently resampled groups (P(X > Y), a ratio). rliable draws its resamples from
+    numpy's global generator: it is seeded here (0) and restored, so a report is reproducible.
+
+    Returns:
+        ``(point estimate, [lower, upper])``.
+    """
+    from rliable import library as rly
+
+    state = np.random.get_state()
+    np.random.seed(0)
+    try:
+        point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps)
+    finally:
+        np.random.set_state(state)
+    return np.asarray(point["x"], float), np.asarray(ci["x"], float)
+
+
+def iqm(values: np.ndarray) -> float:
+    """The interquartile mean (rliable's ``aggregate_iqm``: the 25% trimmed mean of all values)."""
+    from rliable import metrics
+
+    return float(metrics.aggregate_iqm(np.asarray(values, float).reshape(-1, 1)))
 
 
 def bootstrap_ci(
-    values: np.ndarray, stat=iqm, samples: int = 2000, level: float = 0.95, seed: int = 0
+    values: np.ndarray, stat=iqm, samples: int = REPS, level: float = 0.95, seed: int = 0
 ) -> tuple[float, float]:
-    """A percentile bootstrap interval of ``stat`` over runs (resampled with replacement)."""
-    values = np.asarray(values, float)
-    rng = np.random.default_rng(seed)
-    draws = [stat(rng.choice(values, size=values.size, replace=True)) for _ in range(samples)]
-    low, high = np.percentile(draws, [50 * (1 - level), 50 * (1 + level)])
-    return float(low), float(high)
+    """A 95% interval of ``stat`` over runs: rliable's stratified bootstrap (one task), seeded.
+
+    ``level`` and ``seed`` are kept for callers of the earlier version: only 0.95 and 0 are used.
+    """
+    if level != 0.95 or seed != 0:
+        raise ValueError("bootstrap_ci: rliable's 95% interval with seed 0 only")
+    x = np.asarray(values, float).reshape(-1, 1)
+    _, ci = _bootstrap(x, lambda s: np.array([stat(s.ravel())]), samples)
+    return float(ci[0, 0]), float(ci[1, 0])
+
+
+@dataclass
+class Group:
+    """A group's numbers: the table's row."""
+
+    panel: str
+    label: str
+    algo: str
+    env: str
+    dist: str
+    seeds: list[int]
+    budget: float  # the last evaluation every run of the group has (or --budget if smaller)
+    finals: np.ndarray  # per run: the mean of its last LAST evaluations within the budget
+    grid: np.ndarray  # the first run's evaluation frames within the budget
+    curves: np.ndarray  # runs × grid, each run interpolated on the grid
+    stats: dict | None  # {"iqm": (point, lo, hi), "mean": (...)} from MIN_RUNS_IQM runs on
+    threshold: float | None
+    reach: np.ndarray | None  # per run: frames of its first evaluation >= threshold (or budget)
+    reached: np.ndarray | None  # per run: did it reach the threshold within the budget
+    reach_stats: tuple | None  # IQM of reach with its interval, from MIN_RUNS_IQM runs on
+
+    @property
+    def n(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def best_of_mean_curve(self) -> tuple[float, float, float]:
+        """Tianshou's metric: the max over evaluations of the mean curve within the budget,
+        with the std over runs there and the frames where it is."""
+        mean = self.curves.mean(0)
+        i = int(np.argmax(mean))
+        return float(mean[i]), float(self.curves[:, i].std()), float(self.grid[i])
+
+
+def _iqm_and_mean(s: np.ndarray) -> np.ndarray:
+    from rliable import metrics
+
+    return np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)])
+
+
+def summarize(
+    curves: Sequence[Curve],
+    threshold: float | None = None,
+    budget: float | None = None,
+    reps: int = REPS,
+) -> Group:
+    """The numbers of one group of runs (one env × dist × other overrides; seeds apart).
+
+    Args:
+        curves: the group's runs.
+        threshold: the return to reach; None: the runs' ``experiment.thresholds.<env>``, else the
+            preset's (:func:`preset_thresholds`), else none.
+        budget: cut the curves at these frames (default: the shortest run's last evaluation).
+        reps: bootstrap replications.
+    """
+    curves = sorted(curves, key=lambda c: c.seed)
+    first = curves[0]
+    end = min(float(c.frames[-1]) for c in curves)
+    budget = end if budget is None else min(budget, end)
+    finals = np.array([np.mean(_cut(c, budget)[1][-LAST:]) for c in curves])
+    grid = _cut(first, budget)[0]
+    matrix = np.stack([np.interp(grid, *_cut(c, budget)) for c in curves])
+    enough = len(curves) >= MIN_RUNS_IQM
+    stats = None
+    if enough:
+        point, ci = _bootstrap(finals.reshape(-1, 1), _iqm_and_mean, reps)
+        stats = {k: (point[i], ci[0, i], ci[1, i]) for i, k in enumerate(("iqm", "mean"))}
+    if threshold is None:
+        threshold = first.threshold
+    if threshold is None:
+        threshold = preset_thresholds().get((first.algo, first.env))
+    reach = reached = reach_stats = None
+    if threshold is not None:
+        reach, reached = np.empty(len(curves)), np.zeros(len(curves), bool)
+        for i, c in enumerate(curves):
+            x, y = _cut(c, budget)
+            hit = np.nonzero(y >= threshold)[0]
+            reached[i] = hit.size > 0
+            reach[i] = x[hit[0]] if hit.size else budget  # never: counted at the budget
+        if enough:
+            point, ci = _bootstrap(reach.reshape(-1, 1), _iqm_and_mean, reps)
+            reach_stats = (point[0], ci[0, 0], ci[1, 0])
+    return Group(
+        first.panel, first.label, first.algo, first.env, first.dist, [c.seed for c in curves],
+        budget, finals, grid, matrix, stats, threshold, reach, reached, reach_stats,
+    )  # fmt: skip
+
+
+def _point(x: np.ndarray) -> float:
+    """IQM from MIN_RUNS_IQM runs on, else the mean: the number a group is summed up by."""
+    return iqm(x) if len(x) >= MIN_RUNS_IQM else float(np.mean(x))
+
+
+def _poi(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    from rliable import metrics
+
+    return np.array([metrics.probability_of_improvement(x, y)])
+
+
+def compare(beta: Group, gaussian: Group, reps: int = REPS) -> dict:
+    """Beta against a Gaussian group of the same panel and other overrides.
+
+    Returns:
+        ``poi``: P(Beta > Gaussian) of the final returns (rliable's probability of improvement,
+        the Mann–Whitney U statistic over all run pairs), ``(point, lo, hi)`` with its interval
+        when both have MIN_RUNS_IQM runs, else ``(point, None, None)``; ``diff``: Beta − Gaussian of
+        the groups' IQM (or mean); ``ratio``: frames to the threshold, Beta / Gaussian, of the
+        groups' IQM (or mean) of per-run frames (a run that never reaches it counted at the
+        budget), ``(point, lo, hi)`` or None without a threshold.
+    """
+    enough = min(beta.n, gaussian.n) >= MIN_RUNS_IQM
+    b, g = beta.finals.reshape(-1, 1), gaussian.finals.reshape(-1, 1)
+    if enough:
+        point, ci = _bootstrap([b, g], _poi, reps)
+        poi = (point[0], ci[0, 0], ci[1, 0])
+    else:
+        poi = (float(_poi(b, g)[0]), None, None)
+    out = {"poi": poi, "diff": _point(beta.finals) - _point(gaussian.finals), "ratio": None}
+    if beta.reach is not None and gaussian.reach is not None:
+        stat = iqm if enough else np.mean
+
+        def ratio(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return np.array([stat(x) / stat(y)])
+
+        if enough:
+            point, ci = _bootstrap([beta.reach.reshape(-1, 1), gaussian.reach.reshape(-1, 1)],
+                                   ratio, reps)  # fmt: skip
+            out["ratio"] = (point[0], ci[0, 0], ci[1, 0])
+        else:
+            out["ratio"] = (float(ratio(beta.reach, gaussian.reach)[0]), None, None)
+    return out
+
+
+def aggregate_over_tasks(pairs: Sequence[tuple[Group, Group]], reps: int = REPS) -> dict | None:
+    """P(Beta > Gaussian) over several tasks (rliable: the average over tasks of the per-task
+    probability, runs resampled within each task), and the IQM of each distribution's final
+    returns min–max normalized per task (by the lowest and highest final return of either
+    distribution's runs on that task), with intervals. None unless every task has the same number
+    of runs (at least MIN_RUNS_IQM) per distribution: rliable's score matrices are runs × tasks.
+    """
+    nb, ng = {p[0].n for p in pairs}, {p[1].n for p in pairs}
+    if len(pairs) < 2 or len(nb) > 1 or len(ng) > 1 or min(*nb, *ng) < MIN_RUNS_IQM:
+        return None
+    b = np.stack([p[0].finals for p in pairs], axis=1)  # runs × tasks
+    g = np.stack([p[1].finals for p in pairs], axis=1)
+    point, ci = _bootstrap([b, g], _poi, reps)
+    out = {"poi": (point[0], ci[0, 0], ci[1, 0])}
+    lo, hi = np.minimum(b.min(0), g.min(0)), np.maximum(b.max(0), g.max(0))
+    span = np.where(hi > lo, hi - lo, 1.0)
+    for name, s in (("beta", b), ("gaussian", g)):
+        point, ci = _bootstrap((s - lo) / span, lambda x: _iqm_and_mean(x)[:1], reps)
+        out[name] = (point[0], ci[0, 0], ci[1, 0])
+    return out
+
+
+def _pairs(groups: Sequence[Group]) -> list[tuple[Group, Group, str]]:
+    """``(beta, gaussian, rest)``: groups of one panel whose labels differ only in the dist."""
+
+    def rest(g: Group) -> str:
+        return " ".join(t for t in g.label.split() if not t.startswith("dist=")) or "—"
+
+    out = []
+    for b in groups:
+        if b.dist != "beta":
+            continue
+        for g in groups:
+            if g.dist.startswith("gaussian") and g.panel == b.panel and rest(g) == rest(b):
+                out.append((b, g, rest(b)))
+    return out
+
+
+def _ci(p: tuple | None, fmt: str = "{:.1f}") -> str:
+    return f"{fmt.format(p[0])} [{fmt.format(p[1])}, {fmt.format(p[2])}]"
+
+
+def _k(frames: float) -> str:
+    return f"{frames / 1e3:,.0f}k"
+
+
+def load_curves(source: str | Path, metric: str = "eval/return", panel: str = "env"):
+    """A sweep directory's runs, or the rows of a curves CSV (``--curves``)."""
+    source = Path(source)
+    if source.suffix == ".csv" and source.is_file():
+        return csv_curves(source, panel)
+    curves = sweep_curves(source, metric, panel)
+    if not curves:
+        raise FileNotFoundError(f"no finished runs under {source}")
+    return curves
+
+
+def report_table(
+    groups: Sequence[Group], panel: str = "env", reps: int = REPS, budget_given: bool = False
+) -> str:
+    """The markdown of the report: the groups' table, Beta against Gaussian, and the caption."""
+    any_iqm = any(g.n >= MIN_RUNS_IQM for g in groups)
+    any_threshold = any(g.threshold is not None for g in groups)
+    tianshou = any(g.algo == "trpo" and g.env in TIANSHOU_TRPO_1M for g in groups)
+    head = [panel, "group", "runs", "budget (frames)"]
+    if any_iqm:
+        head.append("final return: IQM [95% CI]")
+    head += ["final return: mean [95% CI]", "max of mean curve ± std (at frames)"]
+    if any_threshold:
+        head += ["threshold", "frames to it, per run"]
+        head.append("frames to it: IQM [95% CI]" if any_iqm else "frames to it: mean")
+    if tianshou:
+        head.append("Tianshou TRPO 1M (max of mean curve ± std, 10 seeds)")
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for g in groups:
+        row = [g.panel, g.label, str(g.n), f"{g.budget:,.0f}"]
+        if g.stats is not None:
+            if any_iqm:
+                row.append(_ci(g.stats["iqm"]))
+            row.append(_ci(g.stats["mean"]))
+        else:
+            if any_iqm:
+                row.append(f"— (n = {g.n})")
+            runs = " / ".join(f"{v:.1f}" for v in g.finals)
+            row.append(f"mean (n = {g.n}): {g.finals.mean():.1f} (runs {runs})")
+        best, std, at = g.best_of_mean_curve
+        row.append(f"{best:.1f} ± {std:.1f} ({at:,.0f})")
+        if any_threshold:
+            if g.threshold is None:
+                row += ["—", "—", "—"]
+            else:
+                per_run = " ".join(
+                    _k(f) if hit else f"≥{_k(f)}" for f, hit in zip(g.reach, g.reached, strict=True)
+                )
+                row += [f"{g.threshold:g}", f"{per_run} ({int(g.reached.sum())}/{g.n} reach it)"]
+                if g.reach_stats is not None:
+                    row.append("IQM " + _ci(g.reach_stats, "{:,.0f}"))
+                else:
+                    row.append(f"mean (n = {g.n}): {g.reach.mean():,.0f}")
+        if tianshou:
+            ref = TIANSHOU_TRPO_1M.get(g.env) if g.algo == "trpo" else None
+            row.append(f"{ref[0]:,.0f} ± {ref[1]:,.0f}" if ref else "—")
+        lines.append("| " + " | ".join(row) + " |")
+    pairs = _pairs(groups)
+    if pairs:
+        lines += [
+            "",
+            f"| {panel} | group | P(Beta > Gaussian) [95% CI] | final return: Beta − Gaussian "
+            f"({'IQM, or mean below 4 runs' if any_iqm else 'means'}) "
+            "| frames to the threshold: Beta / Gaussian [95% CI] |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        by_rest: dict[tuple[str, str], list] = defaultdict(list)
+        for b, g, rest in pairs:
+            c = compare(b, g, reps)
+            by_rest[(rest, g.label)].append((b, g))
+            poi = _ci(c["poi"], "{:.2f}") if c["poi"][1] is not None else (
+                f"{c['poi'][0]:.2f} (n = {b.n}, {g.n}: no interval)"
+            )  # fmt: skip
+            if c["ratio"] is None:
+                ratio = "—"
+            elif c["ratio"][1] is not None:
+                ratio = _ci(c["ratio"], "{:.2f}")
+            else:
+                ratio = f"{c['ratio'][0]:.2f} (means, n = {b.n}, {g.n}: no interval)"
+            vs = "" if len({x.label for _, x, _ in pairs if x.panel == b.panel}) == 1 else (
+                f" vs {g.label}"
+            )  # fmt: skip
+            lines.append(f"| {b.panel} | {rest}{vs} | {poi} | {c['diff']:+.1f} | {ratio} |")
+        for (rest, _), tasks in by_rest.items():
+            agg = aggregate_over_tasks(tasks, reps)
+            if agg is not None:
+                lines.append(
+                    f"| all {len(tasks)} | {rest} | "
+                    f"{_ci(agg['poi'], '{:.2f}')} | normalized IQM: Beta "
+                    f"{_ci(agg['beta'], '{:.2f}')}, Gaussian {_ci(agg['gaussian'], '{:.2f}')} | — |"
+                )
+    budget = "--budget" if budget_given else "the last evaluation all runs of the group have"
+    caption = [
+        "",
+        f"Final return: the mean of a run's last {LAST} evaluations within the budget ({budget}). "
+        "Max of mean curve: Tianshou's metric, the highest point of the mean curve over runs "
+        "within the budget, ± the std over runs at that evaluation. "
+        + (
+            f"IQM (the 25% trimmed mean) only from {MIN_RUNS_IQM} runs on; below, the mean and "
+            "each run. 95% intervals: rliable's stratified bootstrap over runs (percentile, "
+            f"{reps:,} replications, seed 0)."
+            if any_iqm
+            else f"Every group has fewer than {MIN_RUNS_IQM} runs: the mean and each run, no "
+            "interquartile mean and no bootstrap interval (too few runs to carry one)."
+        ),
+    ]
+    if any_threshold:
+        caption.append(
+            "Frames to the threshold (fixed in the preset before the runs, `experiment.thresholds`,"
+            " or `--threshold`): a run's first evaluation at or above it; a run that never reaches"
+            " it within the budget is counted at the budget (marked ≥: right-censored, so its "
+            "true value is larger and a group's frames are a lower bound). Ratio below 1: Beta "
+            "reaches it in fewer frames."
+        )
+    if pairs:
+        caption.append(
+            "P(Beta > Gaussian): rliable's probability of improvement of the final returns "
+            "(the chance that a random Beta run ends above a random Gaussian run; 0.5: no "
+            "difference)"
+            + (
+                "; the 'all' rows average it over the tasks and give the IQM of each "
+                "distribution's final returns min–max normalized per task (by the lowest and "
+                "highest final return of either distribution on that task)."
+                if any_iqm
+                else "."
+            )
+        )
+    if tianshou:
+        caption.append(
+            "Tianshou TRPO 1M: Tianshou's MuJoCo benchmark (v4 tasks, 10 seeds), the max of the "
+            "mean curve within 1M steps ± 1 std: compare it with the max-of-mean-curve column."
+        )
+    return "\n".join(lines + caption) + "\n"
 
 
 def report(
@@ -154,91 +617,102 @@ def report(
     metric: str = "eval/return",
     panel: str = "env",
     threshold: float | None = None,
+    budget: float | None = None,
+    reps: int = REPS,
+    out: str | Path | None = None,
 ) -> tuple[Path, Path]:
-    """Write ``report.png`` (one panel per env or ``panel`` value, mean ± 1 std over seeds) and
-    ``report.md``: per group the final value (mean ± std), its interquartile mean with a 95%
-    bootstrap interval over seeds, the frames at which the mean curve first reaches
-    ``threshold`` (when given), and the Beta/Gaussian ratio of final means for groups that differ
-    only in the distribution."""
-    sweep_dir = Path(sweep_dir)
-    groups = find_runs(sweep_dir, panel)
-    if not groups:
-        raise FileNotFoundError(f"no finished runs under {sweep_dir}")
-    fig = Figure(figsize=(5.5 * len(groups), 3.8), dpi=100)
-    axes = fig.subplots(1, len(groups), squeeze=False)
-    reach = (
-        f" | frames to {threshold:g}: mean curve | runs reaching it, median frames"
-        if threshold is not None
-        else ""
-    )
-    lines = [
-        f"| {panel} | group | seeds | final (mean ± std) | mean [95% CI] | IQM [95% CI]{reach} |",
-        "| --- | --- | --- | --- | --- | ---"
-        + (" | --- | --- |" if threshold is not None else " |"),
-    ]
-    ratios = []
-    for ax, (env, by_label) in zip(axes[0], sorted(groups.items()), strict=True):
-        finals_by_label = {}
-        for label, dirs in sorted(by_label.items()):
-            x, mean, std = aggregate(dirs, metric)
-            ax.plot(x, mean, label=f"{label} (n={len(dirs)})")
-            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-            finals = np.array([final_return(d, metric) for d in dirs])
-            finals_by_label[label] = finals
-            low, high = bootstrap_ci(finals, stat=np.mean)
-            row = (
-                f"| {env} | {label} | {len(dirs)} | {finals.mean():.1f} ± {finals.std():.1f} | "
-                f"{finals.mean():.1f} [{low:.1f}, {high:.1f}] | "
-            )
-            if len(dirs) >= 4:  # an IQM of fewer runs trims nothing: it is the mean
-                low, high = bootstrap_ci(finals)
-                row += f"{iqm(finals):.1f} [{low:.1f}, {high:.1f}]"
+    """Write ``report.md`` (:func:`report_table`) and ``report.png``: per panel the learning
+    curves (IQM with its 95% pointwise stratified-bootstrap band from 4 runs on; below, the
+    mean with the runs' min–max) above the performance profiles of the final returns (the
+    fraction of runs ending above τ, with its 95% band).
+
+    Args:
+        sweep_dir: a sweep directory, or a curves CSV written by ``--curves``.
+        metric: the curve (a sweep's; a CSV holds one).
+        panel: ``env`` or an override key (e.g. ``replay_ratio``).
+        threshold: the return to reach (default: the preset's, see :func:`summarize`).
+        budget: cut the curves at these frames.
+        reps: bootstrap replications.
+        out: the directory to write to (default: the sweep directory; for a CSV, the current
+            directory, as ``<csv stem>_report.md`` and ``.png``).
+    """
+    from rliable import library as rly
+
+    source = Path(sweep_dir)
+    curves = load_curves(source, metric, panel)
+    by_group: dict[tuple[str, str], list[Curve]] = defaultdict(list)
+    for c in curves:
+        by_group[(c.panel, c.label)].append(c)
+    groups = [summarize(by_group[k], threshold, budget, reps) for k in sorted(by_group)]
+    panels = sorted({g.panel for g in groups})
+    fig = Figure(figsize=(5.5 * len(panels), 7.4), dpi=100)
+    axes = fig.subplots(2, len(panels), squeeze=False)
+    for col, name in enumerate(panels):
+        ax, prof = axes[0, col], axes[1, col]
+        mine = [g for g in groups if g.panel == name]
+        finals = np.concatenate([g.finals for g in mine])
+        pad = 0.05 * (finals.max() - finals.min()) or 1.0  # the profile's both ends in view
+        taus = np.linspace(finals.min() - pad, finals.max() + pad, 101)
+        for g in mine:
+            if g.n >= MIN_RUNS_IQM:
+                # Pointwise, as rliable's sample-efficiency curves: the runs are resampled
+                # at each evaluation (the evaluations are the "tasks" of the score matrix).
+                point, ci = _bootstrap(g.curves, lambda s: trim_mean(s, 0.25, axis=0), reps)
+                band = "IQM, 95% CI"
             else:
-                row += f"— (n = {len(dirs)})"
-            if threshold is not None:
-                hit = np.nonzero(mean >= threshold)[0]
-                row += f" | {int(x[hit[0]]):,}" if hit.size else " | not reached"
-                per_run = [frames_to(d, threshold, metric) for d in dirs]
-                reached = [f for f in per_run if f is not None]
-                row += f" | {len(reached)}/{len(dirs)}" + (
-                    f", {int(np.median(reached)):,}" if reached else ""
+                point, ci = g.curves.mean(0), np.stack([g.curves.min(0), g.curves.max(0)])
+                band = "mean, min–max"
+            (line,) = ax.plot(g.grid, point, label=f"{g.label} (n={g.n}): {band}")
+            ax.fill_between(g.grid, ci[0], ci[1], alpha=0.2, color=line.get_color())
+            scores = {"x": g.finals.reshape(-1, 1)}
+            profile, bands = (
+                rly.create_performance_profile(
+                    scores, taus, custom_profile_func=_profile, reps=reps
                 )
-            lines.append(row + " |")
-        for label, finals in finals_by_label.items():
-            other = label.replace("dist=beta", "dist=gaussian")
-            if "dist=beta" in label and other in finals_by_label:
-                b, g = finals.mean(), finals_by_label[other].mean()
-                # A ratio reads "Beta better" only above 1 when both returns are positive.
-                ratio = f"{b / g:.2f}" if b > 0 and g > 0 else "—"
-                ratios.append(
-                    f"| {env} | {label.replace('dist=beta', '').strip() or '—'} | {ratio} "
-                    f"| {b - g:+.1f} |"
-                )
-        ax.set_title(f"{env}: mean, band ± 1 std over seeds")
+                if g.n >= MIN_RUNS_IQM
+                else ({"x": _profile(scores["x"], taus)}, None)
+            )
+            prof.plot(taus, profile["x"], color=line.get_color(), label=f"{g.label} (n={g.n})")
+            if bands is not None:
+                prof.fill_between(taus, *bands["x"], alpha=0.2, color=line.get_color())
+        shown = {g.threshold for g in mine if g.threshold is not None}
+        for t in shown:
+            ax.axhline(t, color="grey", ls="--", lw=1, label=f"threshold {t:g}")
+        ax.set_title(f"{name}: IQM with 95% CI from 4 runs, else mean with min–max", fontsize=9)
         ax.set_xlabel("environment frames")
         ax.xaxis.set_major_formatter(EngFormatter())
         ax.set_ylabel(metric)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    if ratios:
-        lines += [
-            "",
-            f"| {panel} | group | Beta / Gaussian (final means; both > 0) | Beta − Gaussian |",
-            "| --- | --- | --- | --- |",
-        ]
-        lines += ratios
+        prof.set_title(f"{name}: performance profile of the final returns (95% CI)", fontsize=9)
+        prof.set_xlabel(f"τ (final return: mean of the last {LAST} evaluations)")
+        prof.set_ylabel("fraction of runs with final return > τ")
+        prof.set_ylim(-0.02, 1.02)
+        prof.grid(alpha=0.3)
+        prof.legend(fontsize=7)
     fig.tight_layout()
-    png, md = sweep_dir / "report.png", sweep_dir / "report.md"
+    if out is None and source.suffix == ".csv" and source.is_file():
+        out, stem = Path.cwd(), f"{source.stem}_report"
+    else:
+        out, stem = Path(out or source), "report"
+    out.mkdir(parents=True, exist_ok=True)
+    png, md = out / f"{stem}.png", out / f"{stem}.md"
     fig.savefig(png)
-    md.write_text("\n".join(lines) + "\n")
+    md.write_text(report_table(groups, panel, reps, budget is not None))
     return png, md
+
+
+def _profile(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """The score distribution: the fraction of runs above each τ (rliable's
+    ``run_score_deviation``, vectorized over τ)."""
+    return (np.asarray(scores).reshape(-1, 1) > np.asarray(taus)[None]).mean(0)
 
 
 #: The config keys a tuning sweep (``+experiment=fig4_1_tune``) varies, besides the seed.
 TUNED_KEYS = ("algo.lr_actor", "algo.lr_critic", "dist.sigma", "dist.sigma_init")
 
 
-def final_return(run_dir: str | Path, metric: str = "eval/return", last: int = 3) -> float:
+def final_return(run_dir: str | Path, metric: str = "eval/return", last: int = LAST) -> float:
     """The selection rule's number: the mean of a run's last ``last`` evaluations."""
     values = [v for _, v in read_metrics(run_dir)[metric][-last:]]
     return float(np.mean(values))
@@ -246,26 +720,28 @@ def final_return(run_dir: str | Path, metric: str = "eval/return", last: int = 3
 
 def export_curves(sweep_dir: str | Path, out: str | Path, metric: str = "eval/return") -> Path:
     """Write the ``metric`` curve of every finished run under ``sweep_dir`` to one compact CSV
-    (``algo,env,dist,seed,frames,value``; a Gaussian's σ options in ``dist``, e.g.
-    ``gaussian[sigma=tanh]``), small enough to commit beside the figures it makes."""
-    rows = ["algo,env,dist,seed,frames,value"]
-    for config_file in sorted(Path(sweep_dir).glob("**/.hydra/config.yaml")):
-        run = config_file.parent.parent
-        if not (run / "learning_curve.png").exists():
-            continue
-        cfg = OmegaConf.load(config_file)
+    (``algo,env,dist,seed,frames,value,overrides``; a Gaussian's σ options in ``dist``, e.g.
+    ``gaussian[sigma=tanh]``; the run's overrides as a JSON list, so that ``beta-rl-report
+    OUT.csv`` groups the runs as the sweep did), small enough to commit beside the figures it
+    makes. Values keep ``metrics.csv``'s 6 significant digits: the report of the CSV is the
+    report of the sweep."""
+    rows = [["algo", "env", "dist", "seed", "frames", "value", "overrides"]]
+    for run, overrides in _finished_runs(sweep_dir):
+        cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
         options = ";".join(
             f"{k}={cfg.dist[k]}"
             for k in ("clip", "sigma", "sigma_init")
             if cfg.dist.get(k) is not None
         )
         dist = f"{cfg.dist.name}[{options}]" if options else cfg.dist.name
+        ov = json.dumps([f"{k}={v}" for k, v in overrides.items()])
         for frames, value in read_metrics(run)[metric]:
             rows.append(
-                f"{cfg.algo.name},{cfg.env.name},{dist},{cfg.seed},{int(frames)},{value:.4g}"
+                [cfg.algo.name, cfg.env.name, dist, cfg.seed, int(frames), f"{value:.6g}", ov]
             )
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    Path(out).write_text("\n".join(rows) + "\n")
+    with open(out, "w", newline="") as f:
+        csv.writer(f, lineterminator="\n").writerows(rows)
     return Path(out)
 
 
@@ -413,13 +889,29 @@ def atv_rollouts(
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="beta-rl-report", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="beta-rl-report", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
     parser.add_argument(
-        "sweep_dir", type=Path, nargs="+", help="a sweep (or, with --rollouts, runs)"
+        "sweep_dir",
+        type=Path,
+        nargs="+",
+        help="a sweep, or a curves CSV written by --curves (or, with --rollouts, runs)",
     )
     parser.add_argument("--metric", default="eval/return")
     parser.add_argument("--panel", default="env", help="env, or an override key (replay_ratio)")
-    parser.add_argument("--threshold", type=float, help="report the frames to reach this value")
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        help="the return to reach (default: the preset's experiment.thresholds.<env>)",
+    )
+    parser.add_argument("--budget", type=float, metavar="FRAMES", help="cut the curves here")
+    parser.add_argument(
+        "--reps", type=int, default=REPS, help=f"bootstrap replications (default {REPS:,})"
+    )
+    parser.add_argument(
+        "--out", type=Path, metavar="DIR", help="write report.md/.png here (default: the sweep)"
+    )
     parser.add_argument("--rollouts", type=Path, metavar="OUT.png", help="draw ATV rollouts")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument(
@@ -432,7 +924,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--curves", type=Path, metavar="OUT.csv", help="also write every run's curve to one CSV"
     )
     args = parser.parse_args(argv)
+    if args.reps < 1:
+        parser.error(f"--reps {args.reps}: allowed: a positive number of replications")
     if args.curves:
+        if args.sweep_dir[0].suffix == ".csv":
+            parser.error("--curves: give a sweep directory, not a curves CSV")
         print(f"wrote {export_curves(args.sweep_dir[0], args.curves, args.metric)}")
     if args.tuning:
         try:
@@ -451,9 +947,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     if len(args.sweep_dir) != 1:
         parser.error("give one sweep directory (several run directories only with --rollouts)")
     try:
-        png, md = report(args.sweep_dir[0], args.metric, args.panel, args.threshold)
+        png, md = report(
+            args.sweep_dir[0],
+            args.metric,
+            args.panel,
+            args.threshold,
+            args.budget,
+            args.reps,
+            args.out,
+        )
     except (FileNotFoundError, KeyError) as err:
-        print(f"beta-rl-report: error: {err}", file=sys.stderr)
+        print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
         sys.exit(2)
     print(md.read_text(), end="")
     print(f"wrote {png} and {md}")

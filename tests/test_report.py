@@ -1,4 +1,7 @@
-"""A small real multirun sweep, then the report on its directory."""
+"""beta-rl-report's statistics on synthetic sweeps: hand-made ``metrics.csv`` curves in the layout
+of a Hydra multirun (``<sweep>/<job>/.hydra/{overrides,config}.yaml``), so that every number can be
+checked by hand and the whole file runs in seconds. A real sweep and its report are in
+``tests/test_experiments.py``."""
 
 from __future__ import annotations
 
@@ -7,70 +10,214 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
+from omegaconf import OmegaConf
 
-from beta_rl.loggers import read_metrics
-from beta_rl.report import bootstrap_ci, export_curves, final_return, find_runs, iqm, report
-from tests.conftest import run_cli
+from beta_rl.report import (
+    Curve,
+    bootstrap_ci,
+    compare,
+    csv_curves,
+    export_curves,
+    find_runs,
+    iqm,
+    main,
+    report,
+    summarize,
+    tuning,
+)
+
+REPS = 300  # bootstrap replications in tests (the product's default is 2,000)
+FRAMES = np.arange(0, 1100, 100)  # 11 evaluations, budget 1,000 frames
 
 
-def test_sweep_then_report_agrees_with_the_runs(tmp_path):
-    sweep = tmp_path / "sweep"
-    result = run_cli(
-        "-m",
-        "dist=beta,gaussian",
-        "seed=0,1",
-        "total_frames=320",
-        "logger=none",
-        "eval.episodes=2",
-        "eval.interval_frames=160",
-        f"hydra.sweep.dir={sweep}",
-        cwd=tmp_path,
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert result.stdout.count("beta-rl: done") == 4
-    groups = find_runs(sweep)
-    assert set(groups) == {"pendulum"}
-    assert {k: len(v) for k, v in groups["pendulum"].items()} == {
-        "dist=beta": 2,
-        "dist=gaussian": 2,
+def _job(sweep: Path, job: int, values, *, seed, dist="beta", env="pendulum", algo="ac", lr=None):
+    """One finished run: its overrides, config, metrics.csv and the learning_curve.png marker."""
+    run = sweep / str(job)
+    (run / ".hydra").mkdir(parents=True)
+    overrides = [f"dist={dist}", f"seed={seed}"] + ([f"algo.lr_actor={lr}"] if lr else [])
+    if env != "pendulum":
+        overrides.insert(0, f"env={env}")
+    OmegaConf.save(OmegaConf.create(overrides), run / ".hydra" / "overrides.yaml")
+    cfg = {
+        "seed": seed,
+        "algo": {"name": algo} | ({"lr_actor": lr} if lr else {}),
+        "env": {"name": env},
+        "dist": {"name": dist} | ({"clip": "env"} if dist == "gaussian" else {}),
     }
-    # The installed command, as a user runs it; it prints the table and the files it wrote.
+    OmegaConf.save(OmegaConf.create(cfg), run / ".hydra" / "config.yaml")
+    rows = ["frames,metric,value,wall_time"]
+    rows += [f"{f},eval/return,{v:.6g},0.0" for f, v in zip(FRAMES, values, strict=True)]
+    rows += [
+        f"{f},train/episode_return,{v - 1:.6g},0.0" for f, v in zip(FRAMES, values, strict=True)
+    ]
+    (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+    (run / "learning_curve.png").write_bytes(b"")
+    return run
+
+
+def _sweep(tmp_path: Path, seeds: int, envs=("pendulum",), algo="ac", name="sweep") -> Path:
+    """Beta learns faster and ends higher than the Gaussian, with seed-to-seed noise."""
+    sweep, job = tmp_path / name, 0
+    rng = np.random.default_rng(1)
+    for env in envs:
+        for dist, rate, top in (("beta", 0.02, -150.0), ("gaussian", 0.008, -250.0)):
+            for seed in range(seeds):
+                curve = (
+                    top + (-1200 - top) * np.exp(-rate * FRAMES) + rng.normal(0, 20, FRAMES.size)
+                )
+                _job(sweep, job, curve, seed=seed, dist=dist, env=env, algo=algo)
+                job += 1
+    return sweep
+
+
+def _table(capsys, *args) -> str:
+    main([*map(str, args), "--reps", str(REPS)])
+    return capsys.readouterr().out
+
+
+def test_four_seeds_two_dists_print_iqm_intervals_and_the_probability_of_improvement(
+    tmp_path, capsys
+):
+    sweep = _sweep(tmp_path, seeds=4)
+    out = _table(capsys, sweep, "--threshold", -400)
+    assert "final return: IQM [95% CI]" in out and "P(Beta > Gaussian) [95% CI]" in out
+    groups = find_runs(sweep)["pendulum"]
+    for label, dirs in groups.items():
+        finals = np.sort([np.mean(np.loadtxt(d / "metrics.csv", delimiter=",", skiprows=1,
+                                             usecols=2, max_rows=11)[-3:]) for d in dirs])  # fmt: skip
+        middle = finals[1:3].mean()  # the IQM of 4 runs: the middle two
+        row = next(r for r in out.splitlines() if r.startswith(f"| pendulum | {label} | 4 |"))
+        assert f"| {middle:.1f} [" in row and f"| {finals.mean():.1f} [" in row
+    # Every Beta run ends above every Gaussian run: P = 1 and its whole interval.
+    assert "| pendulum | — | 1.00 [1.00, 1.00] |" in out
+    assert "wrote " in out.splitlines()[-1]
+    assert (sweep / "report.png").stat().st_size > 10000
+
+
+def test_three_seeds_print_the_mean_and_no_iqm(tmp_path, capsys):
+    out = _table(capsys, _sweep(tmp_path, seeds=3))
+    assert "mean (n = 3): " in out and "IQM" not in out
+    assert "(n = 3, 3: no interval)" in out  # no interval of 3 runs either
+
+
+def test_the_two_metrics_on_a_hand_made_curve():
+    frames = np.arange(6) * 100.0
+    runs = [
+        Curve("p", "g", 0, "ac", "pendulum", "beta", frames, np.array([0, 10, 30, 20, 25, 15.0])),
+        Curve("p", "g", 1, "ac", "pendulum", "beta", frames, np.array([0, 20, 10, 40, 15, 5.0])),
+    ]
+    g = summarize(runs, threshold=25.0, reps=REPS)
+    # Final return: the mean of the last 3 evaluations; 20 for both runs.
+    np.testing.assert_allclose(g.finals, [20.0, 20.0])
+    # Tianshou's metric: the max of the mean curve [0, 15, 20, 30, 20, 10]: 30 at 300 frames,
+    # with the std over runs there (20 and 40: 10).
+    assert g.best_of_mean_curve == (30.0, 10.0, 300.0)
+    np.testing.assert_array_equal(g.reach, [200.0, 300.0])
+    assert g.stats is None and g.reach_stats is None  # 2 runs: no IQM, no interval
+    # Within a budget of 400 frames: the last 3 evaluations up to 400.
+    cut = summarize(runs, threshold=35.0, budget=400, reps=REPS)
+    np.testing.assert_allclose(cut.finals, [25.0, 65 / 3])
+    assert cut.budget == 400 and cut.best_of_mean_curve[0] == 30.0
+    np.testing.assert_array_equal(cut.reached, [False, True])
+    np.testing.assert_array_equal(cut.reach, [400.0, 300.0])  # never: counted at the budget
+
+
+def test_frames_to_the_threshold_ratio_with_its_interval(tmp_path):
+    frames = np.arange(6) * 100.0
+
+    def group(dist, firsts):
+        runs = []
+        for seed, first in enumerate(firsts):
+            values = np.where(frames >= first, 1.0, 0.0)
+            runs.append(Curve("p", f"dist={dist}", seed, "ac", "p", dist, frames, values))
+        return summarize(runs, threshold=1.0, reps=REPS)
+
+    beta = group("beta", [100, 100, 100, 100])
+    gauss = group("gaussian", [200, 200, 200, 10_000])  # the last never reaches it
+    np.testing.assert_array_equal(gauss.reach, [200, 200, 200, 500])  # at the budget
+    assert beta.reach_stats[0] == 100 and gauss.reach_stats[0] == 200  # IQM: the middle two
+    c = compare(beta, gauss, reps=REPS)
+    point, low, high = c["ratio"]
+    assert point == 0.5 and low <= 0.5 <= high and low >= 100 / 500 and high <= 0.5
+    # Final returns: Beta 1, 1, 1, 1; the Gaussian 1, 1, 1, 0: P = (4 wins + 12 ties / 2) / 16.
+    assert c["poi"][0] == 0.625
+
+
+def test_the_curves_csv_gives_the_same_table_as_its_sweep(tmp_path):
+    sweep = _sweep(tmp_path, seeds=4, envs=("pendulum", "mountaincar"))
+    csv = export_curves(sweep, tmp_path / "curves.csv")
+    assert csv.read_text().splitlines()[0] == "algo,env,dist,seed,frames,value,overrides"
+    assert len(csv_curves(csv)) == 16
+    _, md_sweep = report(sweep, reps=100)
+    _, md_csv = report(csv, reps=100, out=tmp_path / "from_csv")
+    assert md_csv.read_text() == md_sweep.read_text()
+    table = md_sweep.read_text()
+    # The presets' thresholds (fig4_1: Pendulum -400, MountainCar 80), and the aggregate row.
+    assert "| -400 |" in table and "| 80 |" in table
+    assert "| all 2 | — | " in table and "normalized IQM: Beta" in table
+
+
+def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
+    committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_1_curves.csv"
+    out = _table(capsys, committed, "--out", tmp_path)
+    rows = [r for r in out.splitlines() if r.startswith("| pendulum | dist=")]
+    assert len(rows) == 2 and all("| 10 | 400,000 |" in r for r in rows)
+    assert "| -400 |" in rows[0] and "P(Beta > Gaussian)" in out
+    beta = [c for c in csv_curves(committed) if c.dist == "beta"]
+    finals = sorted(np.mean(c.values[-3:]) for c in beta)
+    assert f"| {np.mean(finals[2:8]):.1f} [" in rows[0]  # IQM of 10: the middle 6 (trim 2.5 → 2)
+
+
+def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
+    sweep = _sweep(tmp_path, seeds=3, envs=("humanoid",), algo="trpo")
+    out = _table(capsys, sweep)
+    assert "Tianshou TRPO 1M" in out and "| 810 ± 126 |" in out
+    assert "| 287.9 |" in out  # fig4_2_trpo's threshold for Humanoid
+
+
+def test_the_installed_command_on_a_sweep(tmp_path):
+    sweep = _sweep(tmp_path, seeds=2)
     script = Path(sys.executable).with_name("beta-rl-report")
-    out = subprocess.run([str(script), str(sweep)], capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [str(script), str(sweep), "--reps", "100"], capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     png, md = (Path(p) for p in out.stdout.strip().splitlines()[-1][len("wrote ") :].split(" and "))
     assert png.stat().st_size > 5000 and md.read_text() in out.stdout
-    table = md.read_text()
-    for label, dirs in groups["pendulum"].items():
-        finals = np.array(
-            [np.mean([v for _, v in read_metrics(d)["eval/return"][-3:]]) for d in dirs]
-        )
-        assert final_return(dirs[0]) == finals[0]
-        row = f"| pendulum | {label} | 2 | {finals.mean():.1f} ± {finals.std():.1f} | "
-        assert row in table and f"{row}{finals.mean():.1f} [" in table
-        assert "— (n = 2)" in table  # no IQM of 2 runs
-    # Beta against Gaussian (final means), and the threshold column.
-    beta, gauss = (
-        np.mean([final_return(d) for d in groups["pendulum"][k]])
-        for k in ("dist=beta", "dist=gaussian")
+
+
+def test_a_bad_panel_is_one_line_and_exit_code_2(tmp_path, capsys):
+    sweep = _sweep(tmp_path, seeds=1)
+    with pytest.raises(SystemExit) as exit_:
+        main([str(sweep), "--panel", "replay_ratio"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and "--panel replay_ratio" in err
+
+
+def test_tuning_table_of_a_synthetic_sweep(tmp_path):
+    sweep = tmp_path / "tune"
+    for job, (lr, seed, level) in enumerate(
+        [(0.1, 100, -200.0), (0.1, 101, -220.0), (0.01, 100, -100.0), (0.01, 101, -500.0)]
+    ):
+        _job(sweep, job, np.full(FRAMES.size, level), seed=seed, lr=lr)
+    table = tuning(sweep)
+    assert (
+        "| ac | pendulum | beta | **lr_actor=0.1** | 100,101 | -200.0, -220.0 | **-210.0** |"
+        in table
     )
-    # Pendulum's returns are negative: a ratio would read backwards, so only the difference.
-    assert f"| pendulum | — | — | {beta - gauss:+.1f} |" in table
-    curves = export_curves(sweep, tmp_path / "curves.csv").read_text().splitlines()
-    assert curves[0] == "algo,env,dist,seed,frames,value"
-    n_evals = sum(
-        len(read_metrics(d)["eval/return"]) for runs in groups["pendulum"].values() for d in runs
-    )
-    assert len(curves) == 1 + n_evals
-    assert any(row.startswith("ac,pendulum,gaussian[clip=env;sigma=softplus") for row in curves)
-    _, md = report(sweep, threshold=-1e9)
-    assert "frames to -1e+09" in md.read_text() and "| 0 | 2/2, 0 |" in md.read_text()
+    assert "| lr_actor=0.01 | 100,101 | -100.0, -500.0 | -300.0 |" in table
 
 
 def test_iqm_and_bootstrap_interval():
     x = np.array([1.0, 2.0, 3.0, 4.0, 100.0, -50.0, 2.5, 3.5])
     assert iqm(x) == np.mean(np.sort(x)[2:6])  # the middle half
-    low, high = bootstrap_ci(x)
+    low, high = bootstrap_ci(x, samples=REPS)
     assert low <= iqm(x) <= high and low < high
-    assert bootstrap_ci(x) == bootstrap_ci(x)  # seeded
-    assert bootstrap_ci(np.full(5, 7.0)) == (7.0, 7.0)
+    assert bootstrap_ci(x, samples=REPS) == (low, high)  # seeded
+    assert bootstrap_ci(np.full(5, 7.0), samples=REPS) == (7.0, 7.0)
+    state = np.random.get_state()[1].copy()
+    bootstrap_ci(x, samples=10)
+    assert (np.random.get_state()[1] == state).all()  # numpy's global generator left as it was
+    with pytest.raises(ValueError):
+        bootstrap_ci(x, level=0.9)
