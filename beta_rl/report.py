@@ -1,12 +1,15 @@
 """Figures and tables from runs' ``metrics.csv`` files.
 
-``beta-rl-report SWEEP_DIR`` groups the finished runs of a sweep by their overrides
-(seed aside), draws one panel per environment (or per value of ``--panel KEY``, e.g.
-``replay_ratio``) with mean ± 1 std over seeds against frames, and writes ``report.png`` and
-``report.md`` into SWEEP_DIR: per group the final return (the mean of a run's last 3
-evaluations; mean ± std over runs), the mean and, from 4 runs on, the interquartile mean with 95%
-bootstrap intervals, the frames to ``--threshold`` (of the mean curve, and per run), and the
-Beta/Gaussian ratio (where both final means are positive) and difference.
+``beta-rl-report SWEEP_DIR`` (or a curves CSV written by ``--curves``) groups the finished runs of
+a sweep by their overrides (seed aside), one panel per environment (or per value of ``--panel
+KEY``, e.g. ``replay_ratio``), and writes ``report.md`` (one table, printed too) and ``report.png``
+(one figure). All statistics are rliable's (Agarwal et al., NeurIPS 2021; stratified bootstrap
+over runs, 95% percentile intervals): per group the final return (the mean of a run's last 3
+evaluations) as IQM (from 4 runs on; below, "mean (n = k)" and each run) and mean, Tianshou's
+metric (the max over evaluations of the mean curve within the budget), the frames to the preset's
+threshold per run and as IQM; Beta against Gaussian the probability of improvement, the ratio of
+frames to the threshold, each with its interval, and over several tasks the aggregate; the
+figure's learning curves carry IQM (or mean) bands above the performance profiles.
 
 ``beta-rl-report --tuning SWEEP_DIR [--write-tuned conf/tuned]`` prints the table of a tuning
 sweep (``+experiment=fig4_1_tune``) and, with ``--write-tuned``, writes each winner's settings as
