@@ -477,7 +477,8 @@ def _ci(p: tuple | None, fmt: str = "{:.1f}") -> str:
 
 
 def _k(frames: float) -> str:
-    return f"{frames / 1e3:,.0f}k"
+    """Frames in 3 significant digits: 59.9k, 400k, 1M."""
+    return f"{frames / 1e6:.3g}M" if frames >= 1e6 else f"{frames / 1e3:.3g}k"
 
 
 def load_curves(source: str | Path, metric: str = "eval/return", panel: str = "env"):
