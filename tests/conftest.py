@@ -11,10 +11,15 @@ import sys
 from importlib import resources
 from pathlib import Path
 
+import absl.logging
 import pytest
 import torch
 from hydra import compose, initialize_config_module
 
+# beta-rl-report's rliable imports absl, whose handler keeps the sys.stderr of its import: under
+# pytest, a capture file. Hydra's logging set-up (an in-process cli.main) closes every handler,
+# and absl's closes its stream unless it is one of sys's own: it would close pytest's capture.
+absl.logging.get_absl_handler().python_handler.stream = sys.__stderr__
 logging.getLogger("torchrl").setLevel(logging.WARNING)
 torch.set_num_threads(1)  # tiny models; pytest-xdist runs one worker per core
 os.environ.setdefault("WANDB_MODE", "offline")
