@@ -1,0 +1,176 @@
+"""PPO (algo=ppo, beta_rl/trainers/ppo.py): TorchRL's ClipPPOLoss against the clipped objective
+computed by hand with every distribution, end-to-end updates, resume, bad input, learning."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from beta_rl.checkpoint import load_checkpoint
+from beta_rl.distributions import policy_entropy
+from beta_rl.errors import ConfigError
+from beta_rl.loggers import read_metrics
+from beta_rl.train import train, validate
+from beta_rl.trainers.ppo import PPO
+from tests.conftest import compose_config, run_cli
+
+DISTS = ["beta", "gaussian", "tanh_normal", "truncated_normal", "beta_mixture"]
+TINY = (
+    "algo=ppo",
+    "logger=none",
+    "algo.envs_per_worker=2",
+    "algo.frames_per_batch=64",
+    "algo.minibatch_size=32",
+    "algo.epochs=2",
+    "total_frames=128",
+    "eval.episodes=1",
+    "log_interval_frames=64",  # a log line per batch
+    "env=pendulum",
+)
+
+
+@pytest.mark.parametrize(
+    "dist", [*DISTS, "gaussian_action"], ids=lambda d: d.replace("gaussian_action", "gauss-clip2")
+)
+def test_ppo_trains_with_every_distribution(tmp_path, dist):
+    """Two batches end to end: every metric finite, the KL and the clip fraction in range, the
+    learning rate annealed, a checkpoint written."""
+    extra = (
+        ("dist=gaussian", "dist.clip=action") if dist == "gaussian_action" else (f"dist={dist}",)
+    )
+    summary = train(compose_config(*TINY, *extra), tmp_path)
+    assert summary["frames"] == 128
+    series = read_metrics(tmp_path)
+    for key in ("loss/objective", "loss/critic", "policy/entropy", "ppo/kl", "ppo/grad_norm"):
+        values = [v for _, v in series[key]]
+        assert len(values) == 2 and all(torch.isfinite(torch.tensor(values))), (key, values)
+    assert all(0 <= v <= 1 for _, v in series["ppo/clip_fraction"])
+    assert all(v >= -1e-6 for _, v in series["ppo/kl"])  # an analytic KL, or a bound on one
+    assert [v for _, v in series["ppo/lr"]] == pytest.approx([3e-4, 1.5e-4])  # 2 batches
+    assert (tmp_path / "checkpoints" / "last.pt").exists()
+
+
+def _batch(algo: PPO, n: int = 64) -> TensorDict:
+    """A collected-looking batch: the actor's own samples, with a synthetic advantage and
+    target, and the critic's values at collection."""
+    obs = torch.randn(n, 3)
+    with torch.no_grad():
+        td = algo.actor(TensorDict({"observation": obs}, [n]))
+        td = algo.loss.critic_network(td)
+    td["advantage"] = torch.randn(n, 1)
+    td["value_target"] = torch.randn(n, 1)
+    return td
+
+
+@pytest.mark.parametrize("dist", DISTS)
+def test_clip_objective_matches_hand_computation(dist):
+    """ClipPPOLoss's entries equal −E[min(r·Â, clip(r, 1−ε, 1+ε)·Â)], c_V·E[(V − V^tgt)²] and
+    −c_H·H with H from the project's policy_entropy (the same noise where it is a sample
+    estimate), on a batch where some ratios are clipped."""
+    cfg = compose_config(
+        *TINY,
+        f"dist={dist}",
+        "algo.normalize_advantage=false",
+        "algo.entropy_coeff=0.01",
+    )
+    torch.manual_seed(0)
+    algo = PPO(cfg, torch.device("cpu"))
+    td = _batch(algo)
+    with torch.no_grad():  # move the policy so that the ratios leave [1 − ε, 1 + ε]
+        for p in algo.loss.actor_network_params.values(True, True):
+            p.add_(0.3 * torch.randn_like(p))
+    torch.manual_seed(1)
+    out = algo.loss(td.clone())
+    dist_new = algo.actor.get_dist(td.select("observation"))
+    ratio = (dist_new.log_prob(td["action"]) - td["action_log_prob"]).exp()
+    adv = td["advantage"].squeeze(-1)
+    eps = 0.2
+    expected = -torch.minimum(ratio * adv, ratio.clamp(1 - eps, 1 + eps) * adv).mean()
+    clipped = ((ratio < 1 - eps) | (ratio > 1 + eps)).float().mean()
+    assert 0 < clipped < 1
+    torch.testing.assert_close(out["loss_objective"], expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["clip_fraction"], clipped)
+    value = algo.loss.critic_network(td.select("observation").clone())["state_value"]
+    torch.testing.assert_close(
+        out["loss_critic"], 0.5 * ((value - td["value_target"]) ** 2).mean(), rtol=1e-5, atol=1e-6
+    )
+    torch.manual_seed(1)
+    entropy = policy_entropy(dist_new).mean()
+    torch.testing.assert_close(out["entropy"], entropy.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["loss_entropy"], -0.01 * entropy, rtol=1e-5, atol=1e-6)
+
+
+def test_update_moves_the_collecting_actor_and_the_entropy_bonus_has_a_gradient():
+    """The optimizer steps the very parameters the collector's actor holds; with tanh_normal
+    (no closed-form entropy) the bonus reaches the policy's parameters."""
+    cfg = compose_config(*TINY, "dist=tanh_normal", "algo.entropy_coeff=1.0")
+    torch.manual_seed(0)
+    algo = PPO(cfg, torch.device("cpu"))
+    td = _batch(algo)
+    out = algo.loss(td)
+    out["loss_entropy"].backward()
+    grads = [p.grad for p in algo.actor.parameters() if p.grad is not None]
+    assert grads and sum(g.abs().sum() for g in grads) > 0
+    before = [p.detach().clone() for p in algo.actor.parameters()]
+    algo.optim.step()
+    assert any(not torch.equal(a, p) for a, p in zip(before, algo.actor.parameters(), strict=True))
+
+
+def test_ppo_resume_continues_the_frame_count(tmp_path):
+    base = (*TINY, "total_frames=256", "checkpoint.interval_frames=1")
+    first = train(compose_config(*base[:-2], "total_frames=128"), tmp_path / "a")
+    assert first["frames"] == 128
+    ckpt = tmp_path / "a" / "checkpoints" / "last.pt"
+    assert load_checkpoint(ckpt)["iteration"] == 2
+    resumed = train(compose_config(*base, f"resume={ckpt}"), tmp_path / "b")
+    assert resumed["frames"] == 256
+    series = read_metrics(tmp_path / "b")
+    assert [f for f, _ in series["train/frames"]] == [192, 256]
+    # the annealing goes on from where it was: iterations 3 and 4 of 4
+    assert [v for _, v in series["ppo/lr"]] == pytest.approx([1.5e-4, 0.75e-4])
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("algo.clip_epsilon=0", r"algo.clip_epsilon=0: must be > 0"),
+        ("algo.epochs=0", r"algo.epochs=0: must be an integer >= 1"),
+        ("algo.minibatch_size=1.5", r"algo.minibatch_size=1.5: must be an integer >= 1"),
+        ("algo.lmbda=2", r"algo.lmbda=2: must be >= 0.0 and <= 1.0"),
+        ("algo.entropy_coeff=-1", r"algo.entropy_coeff=-1: must be >= 0.0"),
+        ("algo.clip_value=-0.1", r"algo.clip_value=-0.1: must be > 0"),
+        ("algo.anneal_lr=maybe", r"algo.anneal_lr=maybe: must be true or false"),
+        ("algo.loss_critic_type=huber", r"algo.loss_critic_type=huber; allowed: l2, smooth_l1, l1"),
+        ("algo.lr=0", r"algo.lr=0: must be > 0"),
+    ],
+)
+def test_bad_ppo_options_are_one_line_errors(override, message):
+    with pytest.raises(ConfigError, match=message):
+        validate(compose_config(*TINY, override))
+
+
+def test_cli_bad_ppo_option_exits_2(tmp_path):
+    result = run_cli("algo=ppo", "algo.epochs=0", "logger=none", cwd=tmp_path, timeout=120)
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.strip().splitlines() if line]
+    assert lines == ["beta-rl: error: algo.epochs=0: must be an integer >= 1"], result.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dist", ["beta", "gaussian"])
+def test_ppo_solves_inverted_pendulum(tmp_path, dist):
+    """Issue 16's check: PPO with either policy balances the pole for the whole 1000-step
+    episode, the defaults (2,048-frame batches) within 60,000 frames (Beta got there at 25,000
+    and held it, the Gaussian at ...)."""
+    cfg = compose_config(
+        "algo=ppo",
+        "env=inverted_pendulum",
+        f"dist={dist}",
+        "total_frames=61440",
+        "logger=none",
+        "eval.interval_frames=10240",
+    )
+    train(cfg, tmp_path)
+    evals = read_metrics(tmp_path)["eval/return"]
+    assert evals[-1][1] == pytest.approx(1000.0), evals
