@@ -161,8 +161,10 @@ def test_cli_bad_ppo_option_exits_2(tmp_path):
 @pytest.mark.parametrize("dist", ["beta", "gaussian"])
 def test_ppo_solves_inverted_pendulum(tmp_path, dist):
     """Issue 16's check: PPO with either policy balances the pole for the whole 1000-step
-    episode, the defaults (2,048-frame batches) within 60,000 frames (Beta got there at 25,000
-    and held it, the Gaussian at ...)."""
+    episode within 61,440 frames with the defaults (the learning rate annealed over those
+    frames). About 2-3 minutes each on a quiet core: too long for the fast suite. With
+    total_frames=200,000 both reached 1,000 at 24,576 frames on seed 0 and held it; with
+    total_frames=24,576 the faster annealing left Beta at 394.)"""
     cfg = compose_config(
         "algo=ppo",
         "env=inverted_pendulum",
