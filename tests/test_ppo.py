@@ -102,11 +102,14 @@ def test_clip_objective_matches_hand_computation(dist):
 
 
 def test_update_moves_the_collecting_actor_and_the_entropy_bonus_has_a_gradient():
-    """The optimizer steps the very parameters the collector's actor holds; with tanh_normal
-    (no closed-form entropy) the bonus reaches the policy's parameters."""
+    """The optimizer steps the very parameters the collector's actor and GAE's critic hold;
+    with tanh_normal (no closed-form entropy) the bonus reaches the policy's parameters."""
     cfg = compose_config(*TINY, "dist=tanh_normal", "algo.entropy_coeff=1.0")
     torch.manual_seed(0)
     algo = PPO(cfg, torch.device("cpu"))
+    stepped = {id(p) for group in algo.optim.param_groups for p in group["params"]}
+    held = [*algo.actor.parameters(), *algo.gae.value_network.parameters()]
+    assert {id(p) for p in held} == stepped
     td = _batch(algo)
     out = algo.loss(td)
     out["loss_entropy"].backward()
