@@ -4,8 +4,9 @@ app_name: beta-rl
 
 header: |
   beta-rl: the Beta policy for bounded continuous control (Chou, Maturana & Scherer, ICML 2017).
-  Trains actor-critic, TRPO or ACER with a Beta or Gaussian policy on classic control, MuJoCo or
-  the off-road ATV task, one run or a sweep; logs, checkpoints and resumes (TorchRL + Hydra).
+  Trains the thesis' algorithms and PPO (the algo group below) with a Beta or Gaussian policy on
+  classic control, MuJoCo or the off-road ATV task, one run or a sweep; logs, checkpoints and
+  resumes (TorchRL + Hydra).
 
   Usage: beta-rl [-m] [GROUP=OPTION ...] [KEY=VALUE ...] [+KEY=VALUE ...]
 
