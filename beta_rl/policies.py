@@ -1,4 +1,4 @@
-"""Distribution heads and the actor factory.
+"""Distribution heads, the registry of policy families, and the actor factory.
 
 A network ends in a linear layer with ``2·d`` outputs (d = action dimension; ``K·(1 + 2·d)`` for a
 mixture of K Betas, see :func:`head_size`); a head turns those into the distribution's parameters
@@ -6,6 +6,13 @@ mixture of K Betas, see :func:`head_size`); a head turns those into the distribu
 network + head in a TorchRL ``ProbabilisticActor`` whose output TensorDict holds the parameters,
 the action and its log-prob, so that a loss can rebuild the behaviour distribution from stored
 data.
+
+Each ``dist`` option is one :class:`PolicyFamily` in :data:`FAMILIES`, keyed by ``dist.name``: its
+head, its distribution class, the TensorDict keys of its parameters, the statistics it logs, the
+options it reads and their checks. :func:`make_actor`, :func:`param_keys`, :func:`head_size`,
+:func:`validate_dist` and :func:`~beta_rl.trainers.common.policy_metrics` read the family and do
+not branch on its name, so a new distribution is one entry here (or :func:`register_family` from
+user code) and one ``conf/dist/<name>.yaml``.
 
 Parameter keys in the TensorDict:
 
@@ -25,10 +32,13 @@ truncated_normal   ``loc``, ``scale``               ``torchrl.modules.TruncatedN
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModule
 from torch import nn
 from torch.nn import functional as F
@@ -38,26 +48,31 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, TruncatedNormal
 from beta_rl.distributions import CLIP_MODES, BetaMixture, BoundedNormal, ScaledBeta
 from beta_rl.errors import ConfigError
 from beta_rl.models import Chain
+from beta_rl.trainers.checks import get, integer, number
 
 __all__ = [
     "ALL_DISTS",
     "DISTS",
+    "FAMILIES",
     "MIXTURE_DISTS",
+    "OPTIONS",
     "SIGMA_MODES",
     "BetaHead",
     "BetaMixtureHead",
     "GaussianHead",
+    "Option",
+    "PolicyFamily",
+    "action_bounds",
     "head_size",
     "make_actor",
+    "mean_of",
     "param_keys",
+    "policy_family",
+    "register_family",
+    "two_vectors",
+    "validate_dist",
 ]
 
-#: The distributions with two ``d``-dimensional parameter vectors (a ``2·d``-output network).
-DISTS = ("beta", "gaussian", "tanh_normal", "truncated_normal")
-#: Mixtures (Chapter 5's future work): more parameters per action dimension, see :func:`head_size`.
-MIXTURE_DISTS = ("beta_mixture",)
-#: Every ``dist`` option.
-ALL_DISTS = (*DISTS, *MIXTURE_DISTS)
 #: K of ``dist=beta_mixture`` when a config does not say (``conf/dist/beta_mixture.yaml``).
 DEFAULT_COMPONENTS = 2
 SIGMA_MODES = ("softplus", "tanh")
@@ -187,13 +202,6 @@ def sigma_offset(sigma: str, sigma_init: float | None, half_range: torch.Tensor)
     return torch.atanh(u).float()
 
 
-def param_keys(dist: str) -> tuple[str, ...]:
-    """The TensorDict keys of a distribution's parameter tensors (see the module docstring)."""
-    if dist == "beta_mixture":
-        return ("logits", "alpha", "beta")
-    return ("alpha", "beta") if dist == "beta" else ("loc", "scale")
-
-
 def _components(value: Any) -> int:
     """``dist.components`` as a positive int, or a one-line ``ConfigError``."""
     ok = isinstance(value, int) and not isinstance(value, bool)
@@ -202,6 +210,279 @@ def _components(value: Any) -> int:
     if not ok or value < 1:
         raise ConfigError(f"dist.components={value}: must be an integer >= 1")
     return value
+
+
+# --- Options: what a ``dist`` config group may set beside ``name`` ------------------------------
+
+
+def _choice(key: str, allowed: tuple[str, ...]) -> Callable[[Any], Any]:
+    """The check that ``dist.<key>`` is one of ``allowed``."""
+
+    def check(value: Any) -> Any:
+        if value not in allowed:
+            raise ConfigError(f"dist.{key}={value}; allowed: {', '.join(allowed)}")
+        return value
+
+    return check
+
+
+def _config_choice(key: str, allowed: tuple[str, ...]) -> Callable[[DictConfig], None]:
+    """The run config's check of ``dist.<key>``: one of ``allowed``, or unset/null."""
+    check = _choice(key, allowed)
+
+    def config(cfg: DictConfig) -> None:
+        if cfg.dist.get(key) is not None:
+            check(cfg.dist[key])
+
+    return config
+
+
+def _config_sigma_init(cfg: DictConfig) -> None:
+    """σ/h at a zero network output: > 0, and < 1 with ``sigma=tanh`` (its σ is at most h). The
+    bound that depends on the action range (tanh's σ ≥ 1e-4) is :func:`sigma_offset`'s."""
+    sigma_init = cfg.dist.get("sigma_init")
+    if sigma_init is not None:
+        high = 1.0 if cfg.dist.get("sigma") == "tanh" else float("inf")
+        number(cfg, "dist.sigma_init", 0.0, high)
+        if sigma_init == high:
+            raise ConfigError(f"dist.sigma_init={sigma_init}: must be < 1 (σ/h) with sigma=tanh")
+
+
+def _config_components(cfg: DictConfig) -> None:
+    integer(cfg, "dist.components", 1)
+
+
+def _unchecked(value: Any) -> Any:
+    return value
+
+
+@dataclass(frozen=True)
+class Option:
+    """An option of the ``dist`` config group (a keyword of :func:`make_actor`).
+
+    Attributes:
+        value: :func:`make_actor`'s check: the value to use, or a one-line ``ConfigError``.
+        config: the run config's check (:func:`validate_dist`): a one-line ``ConfigError``
+            naming the key, its value and what is allowed.
+    """
+
+    value: Callable[[Any], Any]
+    config: Callable[[DictConfig], None]
+
+
+#: The options a family may read (:attr:`PolicyFamily.options`), by name.
+OPTIONS: dict[str, Option] = {
+    # §3.2's approach for a clipped Gaussian: "env" (1) or "action" (2).
+    "clip": Option(_choice("clip", CLIP_MODES), _config_choice("clip", CLIP_MODES)),
+    # σ² = h²·softplus (§4) or σ by tanh in [1e-4, h] (§4.2).
+    "sigma": Option(_choice("sigma", SIGMA_MODES), _config_choice("sigma", SIGMA_MODES)),
+    # σ/h at a zero network output; the head checks it against the action range (sigma_offset).
+    "sigma_init": Option(_unchecked, _config_sigma_init),
+    # K of a mixture.
+    "components": Option(_components, _config_components),
+}
+
+
+# --- Policy families: one per ``dist`` option --------------------------------------------------
+
+
+def two_vectors(dist_cfg: Mapping[str, Any], action_dim: int) -> int:
+    """``2·d`` network outputs: two ``d``-dimensional parameter vectors (§4)."""
+    return 2 * action_dim
+
+
+def mean_of(key: str) -> Callable[[TensorDictBase], torch.Tensor]:
+    """A statistic for :attr:`PolicyFamily.statistics`: the batch mean of a parameter."""
+
+    def mean(batch: TensorDictBase) -> torch.Tensor:
+        return batch[key].mean()
+
+    return mean
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyFamily:
+    """Everything the library knows about one ``dist`` option.
+
+    Attributes:
+        name: ``dist.name``; its config group is ``conf/dist/<name>.yaml``.
+        distribution: the ``torch.distributions.Distribution`` class of the actor, called with the
+            parameters (by :attr:`arguments`), ``low``, ``high`` and the :attr:`passed` options.
+        head: ``(low, high, options) -> nn.Module``, the module that turns the network's outputs
+            into the parameter tensors, in :attr:`arguments` order; ``options`` maps each of
+            :attr:`options` to its checked value.
+        arguments: the distribution's constructor argument → the TensorDict key of its parameter,
+            in the head's output order.
+        statistics: ``policy/<name>`` → its value on a collected batch
+            (:func:`~beta_rl.trainers.common.policy_metrics`), in logging order.
+        options: the :data:`OPTIONS` this family reads; a config setting any other is an error.
+        passed: those of :attr:`options` the distribution takes as keywords too.
+        outputs: ``(dist_cfg, d) -> int``, the number of network outputs the head reads.
+    """
+
+    name: str
+    distribution: type
+    head: Callable[[torch.Tensor, torch.Tensor, Mapping[str, Any]], nn.Module]
+    arguments: Mapping[str, str]
+    statistics: Mapping[str, Callable[[TensorDictBase], torch.Tensor]]
+    options: tuple[str, ...] = ()
+    passed: tuple[str, ...] = ()
+    outputs: Callable[[Mapping[str, Any], int], int] = two_vectors
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        """The TensorDict keys of the parameter tensors, in the head's output order."""
+        return tuple(self.arguments.values())
+
+    def validate(self, cfg: DictConfig) -> None:
+        """Check the run config's ``dist`` group against this family's options.
+
+        Raises:
+            ConfigError: for an option this family does not read, or a bad value of one it does.
+        """
+        for key in cfg.dist:
+            if key != "name" and key not in self.options:
+                allowed = ", ".join(f"dist.{o}" for o in self.options) or "none"
+                raise ConfigError(
+                    f"dist.{key}={cfg.dist.get(key)}: dist={self.name} has no option {key}; "
+                    f"allowed options: {allowed}"
+                )
+        for key in self.options:
+            OPTIONS[key].config(cfg)
+
+
+def _beta_head(low: torch.Tensor, high: torch.Tensor, options: Mapping[str, Any]) -> nn.Module:
+    return BetaHead()
+
+
+def _mixture_head(low: torch.Tensor, high: torch.Tensor, options: Mapping[str, Any]) -> nn.Module:
+    return BetaMixtureHead(options["components"], low.shape[-1])
+
+
+def _bounded_gaussian_head(
+    low: torch.Tensor, high: torch.Tensor, options: Mapping[str, Any]
+) -> nn.Module:
+    """μ and σ in units of the half-range around the interval's centre."""
+    return GaussianHead((high + low) / 2, (high - low) / 2, options["sigma"], options["sigma_init"])
+
+
+def _pre_tanh_gaussian_head(
+    low: torch.Tensor, high: torch.Tensor, options: Mapping[str, Any]
+) -> nn.Module:
+    """TanhNormal squashes a Gaussian on the pre-tanh scale: centre 0, unit half-range."""
+    return GaussianHead(
+        torch.zeros_like(low), torch.ones_like(low), options["sigma"], options["sigma_init"]
+    )
+
+
+def _mixture_outputs(dist_cfg: Mapping[str, Any], action_dim: int) -> int:
+    """``K·(1 + 2·d)``: K logits, then K·d α and K·d β pre-activations."""
+    return _components(dist_cfg.get("components", DEFAULT_COMPONENTS)) * (1 + 2 * action_dim)
+
+
+def _max_weight(batch: TensorDictBase) -> torch.Tensor:
+    """The mean weight of a mixture's heaviest component: 1/K (even) to 1 (one has it all)."""
+    return batch["logits"].softmax(-1).amax(-1).mean()
+
+
+_BETA_STATS = {"alpha": mean_of("alpha"), "beta": mean_of("beta")}
+_NORMAL_STATS = {"mu": mean_of("loc"), "sigma": mean_of("scale")}
+_NORMAL_ARGS = {"loc": "loc", "scale": "scale"}
+_SIGMA_OPTIONS = ("sigma", "sigma_init")
+
+#: Every policy family, by ``dist.name`` (the order of ``beta-rl --help`` and :data:`ALL_DISTS`).
+FAMILIES: dict[str, PolicyFamily] = {
+    family.name: family
+    for family in (
+        # The Beta policy (§3.3): α, β = softplus(x) + 1 (§4), rescaled to the bounds.
+        PolicyFamily(
+            name="beta",
+            distribution=ScaledBeta,
+            head=_beta_head,
+            arguments={"concentration1": "alpha", "concentration0": "beta"},
+            statistics=_BETA_STATS,
+        ),
+        # The Gaussian (§3.1), clipped by the env (§3.2 approach 1) or in the action (approach 2).
+        PolicyFamily(
+            name="gaussian",
+            distribution=BoundedNormal,
+            head=_bounded_gaussian_head,
+            arguments=_NORMAL_ARGS,
+            statistics=_NORMAL_STATS,
+            options=("clip", *_SIGMA_OPTIONS),
+            passed=("clip",),
+        ),
+        # Extra baselines: TorchRL's Gaussian squashed by tanh, and renormalized on the bounds.
+        PolicyFamily(
+            name="tanh_normal",
+            distribution=TanhNormal,
+            head=_pre_tanh_gaussian_head,
+            arguments=_NORMAL_ARGS,
+            statistics=_NORMAL_STATS,
+            options=_SIGMA_OPTIONS,
+        ),
+        PolicyFamily(
+            name="truncated_normal",
+            distribution=TruncatedNormal,
+            head=_bounded_gaussian_head,
+            arguments=_NORMAL_ARGS,
+            statistics=_NORMAL_STATS,
+            options=_SIGMA_OPTIONS,
+        ),
+        # A mixture of K Betas (Chapter 5's future work).
+        PolicyFamily(
+            name="beta_mixture",
+            distribution=BetaMixture,
+            head=_mixture_head,
+            arguments={"logits": "logits", "concentration1": "alpha", "concentration0": "beta"},
+            statistics={**_BETA_STATS, "max_weight": _max_weight},
+            options=("components",),
+            outputs=_mixture_outputs,
+        ),
+    )
+}
+
+#: The built-in families with two ``d``-dimensional parameter vectors (a ``2·d``-output network).
+DISTS = tuple(name for name, family in FAMILIES.items() if family.outputs is two_vectors)
+#: The built-in families with another layout (mixtures, Chapter 5), see :func:`head_size`.
+MIXTURE_DISTS = tuple(name for name in FAMILIES if name not in DISTS)
+#: Every built-in ``dist`` option (families added by :func:`register_family` are in FAMILIES).
+ALL_DISTS = (*DISTS, *MIXTURE_DISTS)
+
+
+def register_family(family: PolicyFamily, *, replace: bool = False) -> PolicyFamily:
+    """Add a policy family, so that :func:`make_actor` and a config's ``dist.name`` know it (the
+    CLI also needs its ``conf/dist/<name>.yaml``).
+
+    Raises:
+        ValueError: if the name is taken and ``replace`` is False.
+    """
+    if family.name in FAMILIES and not replace:
+        raise ValueError(f"a policy family named {family.name!r} is already registered")
+    FAMILIES[family.name] = family
+    return family
+
+
+def policy_family(dist: str, key: str = "dist") -> PolicyFamily:
+    """The family of ``dist``, or a one-line ``ConfigError`` that names ``key``."""
+    family = FAMILIES.get(dist) if isinstance(dist, str) else None
+    if family is None:
+        raise ConfigError(f"{key}={dist}; allowed: {', '.join(FAMILIES)}")
+    return family
+
+
+def validate_dist(cfg: DictConfig) -> None:
+    """The run config's ``dist`` group: a known family and the values of the options it reads.
+
+    Raises:
+        ConfigError: one line naming the bad key, its value and what is allowed.
+    """
+    policy_family(get(cfg, "dist.name"), "dist.name").validate(cfg)
+
+
+def param_keys(dist: str) -> tuple[str, ...]:
+    """The TensorDict keys of a distribution's parameter tensors (see the module docstring)."""
+    return policy_family(dist).keys
 
 
 def head_size(dist_cfg: Mapping[str, Any], action_dim: int) -> int:
@@ -214,12 +495,10 @@ def head_size(dist_cfg: Mapping[str, Any], action_dim: int) -> int:
         action_dim: d.
 
     Raises:
-        ConfigError: for a mixture whose ``components`` is not a positive integer.
+        ConfigError: for an unknown family, or a mixture whose ``components`` is not a positive
+            integer.
     """
-    if dist_cfg["name"] == "beta_mixture":
-        k = _components(dist_cfg.get("components", DEFAULT_COMPONENTS))
-        return k * (1 + 2 * action_dim)
-    return 2 * action_dim
+    return policy_family(dist_cfg["name"]).outputs(dist_cfg, action_dim)
 
 
 def action_bounds(action_spec: TensorSpec, dist: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -251,13 +530,15 @@ def make_actor(
     components: int = DEFAULT_COMPONENTS,
     sigma_init: float | None = None,
 ) -> ProbabilisticActor:
-    """Build a ``ProbabilisticActor`` for one of :data:`ALL_DISTS`.
+    """Build a ``ProbabilisticActor`` for one of the :data:`FAMILIES` (:data:`ALL_DISTS` and any
+    added by :func:`register_family`). Each option is checked and used only by the families that
+    read it (:attr:`PolicyFamily.options`); the others ignore it.
 
     Args:
         network: maps the observation(s) to :func:`head_size` real outputs (``2·d``, d = action
             dimension; ``K·(1 + 2·d)`` for ``beta_mixture``).
         action_spec: the environment's (bounded, continuous) action spec; gives the bounds.
-        dist: one of :data:`ALL_DISTS`.
+        dist: a key of :data:`FAMILIES`.
         clip: for ``dist="gaussian"``, the §3.2 approach: ``"env"`` (1) or ``"action"`` (2).
         sigma: for Gaussian-like dists, ``"softplus"`` (σ² = softplus, §4) or ``"tanh"`` (§4.2).
         in_keys: the TensorDict keys the network reads; default ``["observation"]``.
@@ -273,46 +554,22 @@ def make_actor(
     Raises:
         ConfigError: for an unknown option, or an action space the distribution cannot serve.
     """
-    if dist not in ALL_DISTS:
-        raise ConfigError(f"dist={dist}; allowed: {', '.join(ALL_DISTS)}")
-    if clip not in CLIP_MODES:
-        raise ConfigError(f"dist.clip={clip}; allowed: {', '.join(CLIP_MODES)}")
-    if sigma not in SIGMA_MODES:
-        raise ConfigError(f"dist.sigma={sigma}; allowed: {', '.join(SIGMA_MODES)}")
+    family = policy_family(dist)
+    given = {"clip": clip, "sigma": sigma, "sigma_init": sigma_init, "components": components}
+    options = {key: OPTIONS[key].value(given[key]) for key in family.options}
     low, high = action_bounds(action_spec, dist)
-    keys = param_keys(dist)
-    dist_kwargs: Mapping[str, Any] = {"low": low, "high": high}
-    if dist == "beta":
-        head: nn.Module = BetaHead()
-        dist_class: type = ScaledBeta
-        dist_in_keys = {"concentration1": keys[0], "concentration0": keys[1]}
-    elif dist == "beta_mixture":
-        head = BetaMixtureHead(_components(components), low.shape[-1])
-        dist_class = BetaMixture
-        dist_in_keys = {"logits": keys[0], "concentration1": keys[1], "concentration0": keys[2]}
-    else:
-        dist_in_keys = {"loc": keys[0], "scale": keys[1]}
-        if dist == "tanh_normal":
-            # TanhNormal squashes a Gaussian on the pre-tanh scale: centre 0, unit half-range.
-            head = GaussianHead(torch.zeros_like(low), torch.ones_like(low), sigma, sigma_init)
-            dist_class = TanhNormal
-        else:
-            head = GaussianHead((high + low) / 2, (high - low) / 2, sigma, sigma_init)
-            dist_class = BoundedNormal if dist == "gaussian" else TruncatedNormal
-            if dist == "gaussian":
-                dist_kwargs = {**dist_kwargs, "clip": clip}
     module = TensorDictModule(
-        Chain(network, head),
+        Chain(network, family.head(low, high, options)),
         in_keys=in_keys or ["observation"],
-        out_keys=list(keys),
+        out_keys=list(family.keys),
     )
     return ProbabilisticActor(
         module,
-        in_keys=dist_in_keys,
+        in_keys=dict(family.arguments),
         out_keys=["action"],
         spec=action_spec,
-        distribution_class=dist_class,
-        distribution_kwargs=dict(dist_kwargs),
+        distribution_class=family.distribution,
+        distribution_kwargs={"low": low, "high": high, **{k: options[k] for k in family.passed}},
         return_log_prob=True,
         log_prob_key="action_log_prob",
         default_interaction_type=InteractionType.RANDOM,

@@ -20,7 +20,7 @@ from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.loggers import LOGGERS, RunLogger, check_logger
 from beta_rl.models import MODELS
-from beta_rl.policies import ALL_DISTS, CLIP_MODES, SIGMA_MODES, action_bounds
+from beta_rl.policies import action_bounds, validate_dist
 from beta_rl.trainers import loop
 from beta_rl.trainers.checks import get, integer, number
 from beta_rl.trainers.common import GracefulStop
@@ -31,28 +31,11 @@ __all__ = ["preflight", "resolve_device", "train", "validate"]
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
 
-def validate_dist(cfg: DictConfig) -> None:
-    """The ``dist`` group: a known distribution and its options."""
-    dist = get(cfg, "dist.name")
-    if dist not in ALL_DISTS:
-        raise ConfigError(f"dist.name={dist}; allowed: {', '.join(ALL_DISTS)}")
-    for key, allowed in (("clip", CLIP_MODES), ("sigma", SIGMA_MODES)):
-        if cfg.dist.get(key) is not None and cfg.dist[key] not in allowed:
-            raise ConfigError(f"dist.{key}={cfg.dist[key]}; allowed: {', '.join(allowed)}")
-    sigma_init = cfg.dist.get("sigma_init")
-    if sigma_init is not None:
-        high = 1.0 if cfg.dist.get("sigma") == "tanh" else float("inf")
-        number(cfg, "dist.sigma_init", 0.0, high)
-        if sigma_init == high:
-            raise ConfigError(f"dist.sigma_init={sigma_init}: must be < 1 (σ/h) with sigma=tanh")
-    if dist == "beta_mixture":
-        integer(cfg, "dist.components", 1)
-
-
 def validate(cfg: DictConfig) -> None:
     """Check every user-settable value a run depends on; raise a one-line ``ConfigError``. The
-    run's own keys are checked here, the distribution's by :func:`validate_dist` and the
-    algorithm's by its class (``algo._target_``'s ``validate``)."""
+    run's own keys are checked here, the distribution's by its family
+    (:func:`~beta_rl.policies.validate_dist`) and the algorithm's by its class (``algo._target_``'s
+    ``validate``)."""
     integer(cfg, "seed", 0)
     integer(cfg, "total_frames", 1)
     integer(cfg, "log_interval_frames", 1)

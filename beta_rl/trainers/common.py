@@ -28,7 +28,7 @@ from tqdm import tqdm
 from beta_rl.envs import env_kwargs, make_env
 from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 from beta_rl.models import Networks
-from beta_rl.policies import DEFAULT_COMPONENTS, head_size, make_actor, param_keys
+from beta_rl.policies import head_size, make_actor, policy_family
 
 __all__ = [
     "GracefulStop",
@@ -196,16 +196,15 @@ class Progress:
 def actor_from_config(
     dist_cfg: DictConfig, network: torch.nn.Module, action_spec, in_keys: list[str] | None = None
 ):
-    """:func:`~beta_rl.policies.make_actor` with the options of a ``dist`` config group."""
+    """:func:`~beta_rl.policies.make_actor` with the options of a ``dist`` config group that its
+    family reads (an option the group leaves out keeps ``make_actor``'s default)."""
+    options = policy_family(dist_cfg.name).options
     return make_actor(
         network,
         action_spec,
         dist_cfg.name,
-        clip=dist_cfg.get("clip", "env"),
-        sigma=dist_cfg.get("sigma", "softplus"),
         in_keys=in_keys,
-        components=dist_cfg.get("components", DEFAULT_COMPONENTS),
-        sigma_init=dist_cfg.get("sigma_init"),
+        **{key: dist_cfg[key] for key in options if key in dist_cfg},
     )
 
 
@@ -333,25 +332,15 @@ def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:
 def policy_metrics(
     batch: TensorDictBase, dist: str, bounds: tuple[torch.Tensor, torch.Tensor] | None = None
 ) -> dict[str, float]:
-    """Batch means of the distribution parameters: α and β, or μ and σ; for a Beta mixture α and
-    β over all components and ``policy/max_weight``, the mean weight of the heaviest component
-    (1/K: the components share the mass evenly; 1: one component has it all). With the action
+    """The statistics of the distribution parameters its family logs
+    (:attr:`~beta_rl.policies.PolicyFamily.statistics`): batch means of α and β, or μ and σ; for a
+    Beta mixture α and β over all components and ``policy/max_weight``, the mean weight of the
+    heaviest component (1/K: the components share the mass evenly; 1: one component has it all).
+    With the action
     ``bounds`` (low, high), also ``policy/clipped``: the fraction of action entries at or beyond a
     bound, i.e. those the environment clips (a Gaussian's), or a policy run into a bound."""
-    if dist == "beta_mixture":
-        logits, alpha, beta = (batch[k] for k in param_keys(dist))
-        metrics = {
-            "policy/alpha": alpha.mean().item(),
-            "policy/beta": beta.mean().item(),
-            "policy/max_weight": logits.softmax(-1).amax(-1).mean().item(),
-        }
-    else:
-        k1, k2 = param_keys(dist)
-        names = ("alpha", "beta") if dist == "beta" else ("mu", "sigma")
-        metrics = {
-            f"policy/{names[0]}": batch[k1].mean().item(),
-            f"policy/{names[1]}": batch[k2].mean().item(),
-        }
+    statistics = policy_family(dist).statistics
+    metrics = {f"policy/{name}": stat(batch).item() for name, stat in statistics.items()}
     if bounds is not None:
         action = batch["action"]
         low, high = (b.to(action.device) for b in bounds)
