@@ -4,15 +4,29 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import compose_config  # pytest puts tests/ on sys.path
 from tensordict import TensorDict
 from torch import nn
 from torchrl.data import Bounded, Unbounded
 from torchrl.envs import ExplorationType, set_exploration_type
 
+from beta_rl import policies
 from beta_rl.distributions import BoundedNormal, ScaledBeta
 from beta_rl.errors import ConfigError
 from beta_rl.models import RBFFeatures
-from beta_rl.policies import DISTS, BetaHead, GaussianHead, make_actor
+from beta_rl.policies import (
+    DISTS,
+    BetaHead,
+    GaussianHead,
+    PolicyFamily,
+    head_size,
+    make_actor,
+    mean_of,
+    param_keys,
+    register_family,
+)
+from beta_rl.train import validate
+from beta_rl.trainers.common import actor_from_config, policy_metrics
 
 LOW = torch.tensor([-2.0, 0.0, 10.0])
 HIGH = torch.tensor([2.0, 1.0, 40.0])
@@ -110,6 +124,70 @@ def test_unfitting_action_spaces_raise_config_errors():
         make_actor(nn.Linear(5, 2), spec(1), "nope")
     with pytest.raises(ConfigError, match="dist.clip=sideways"):
         make_actor(nn.Linear(5, 2), spec(1), "gaussian", clip="sideways")
+
+
+class ShiftedBetaHead(nn.Module):
+    """α, β = softplus(x) + 2: a head no built-in family has."""
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        a, b = x.chunk(2, dim=-1)
+        return torch.nn.functional.softplus(a) + 2.0, torch.nn.functional.softplus(b) + 2.0
+
+
+#: A family defined here, outside beta_rl: ScaledBeta under a new name, head and keys.
+SHIFTED_BETA = PolicyFamily(
+    name="shifted_beta",
+    distribution=ScaledBeta,
+    head=lambda low, high, options: ShiftedBetaHead(),
+    arguments={"concentration1": "a", "concentration0": "b"},
+    statistics={"a": mean_of("a"), "b": mean_of("b")},
+)
+
+
+@pytest.fixture
+def shifted_beta(monkeypatch):
+    """SHIFTED_BETA registered for one test (the registry is restored afterwards)."""
+    monkeypatch.setattr(policies, "FAMILIES", dict(policies.FAMILIES))
+    return register_family(SHIFTED_BETA)
+
+
+def test_a_family_registered_outside_the_library_is_built_validated_and_logged(shifted_beta):
+    torch.manual_seed(0)
+    assert param_keys("shifted_beta") == ("a", "b")
+    assert head_size({"name": "shifted_beta"}, 3) == 6
+    actor = make_actor(nn.Linear(5, 6), spec(3), "shifted_beta")
+    td = actor(obs())
+    assert ((td["action"] >= LOW) & (td["action"] <= HIGH)).all()
+    assert (td["a"] >= 2).all() and (td["b"] >= 2).all()
+    dist = actor.get_dist(td.select("a", "b", "observation"))
+    assert isinstance(dist, ScaledBeta)
+    torch.testing.assert_close(dist.log_prob(td["action"]), td["action_log_prob"])
+    # The run config's path: validation, the actor from the dist group, the logged statistics.
+    cfg = compose_config("dist=beta")
+    cfg.dist.name = "shifted_beta"
+    validate(cfg)
+    td = actor_from_config(cfg.dist, nn.Linear(5, head_size(cfg.dist, 3)), spec(3))(obs())
+    metrics = policy_metrics(td, "shifted_beta", (LOW, HIGH))
+    assert set(metrics) == {"policy/a", "policy/b", "policy/clipped"}
+    assert metrics["policy/a"] == pytest.approx(td["a"].mean().item())
+    with pytest.raises(ValueError, match="already registered"):
+        register_family(SHIFTED_BETA)
+
+
+def test_a_config_option_its_family_does_not_read_is_a_one_line_error():
+    with pytest.raises(ConfigError) as err:
+        validate(compose_config("dist=beta", "+dist.clip=action"))
+    assert str(err.value) == (
+        "dist.clip=action: dist=beta has no option clip; allowed options: none"
+    )
+    with pytest.raises(ConfigError) as err:
+        validate(compose_config("dist=tanh_normal", "+dist.components=3"))
+    assert str(err.value) == (
+        "dist.components=3: dist=tanh_normal has no option components; allowed options: "
+        "dist.sigma, dist.sigma_init"
+    )
+    with pytest.raises(ConfigError, match="^dist.name=nope; allowed: beta, gaussian, "):
+        validate(compose_config("dist=beta", "dist.name=nope"))
 
 
 def test_rbf_features_are_fixed_seeded_and_approximate_the_kernel():
