@@ -3,6 +3,7 @@ the graceful stop on SIGINT/SIGTERM."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
@@ -206,6 +207,22 @@ def actor_from_config(
         in_keys=in_keys,
         **{key: dist_cfg[key] for key in options if key in dist_cfg},
     )
+
+
+def on_policy_batch(algo: DictConfig) -> int:
+    """``algo.frames_per_batch`` rounded up to whole time steps of every copy
+    (``num_workers × envs_per_worker``)."""
+    copies = num_workers(algo.num_workers) * int(algo.envs_per_worker)
+    return math.ceil(int(algo.frames_per_batch) / copies) * copies
+
+
+def task_specs(cfg: DictConfig):
+    """The observation spec and the unbatched action spec of the task, from one copy."""
+    probe = make_env(cfg.env, num_envs=1, seed=int(cfg.seed))
+    try:
+        return probe.observation_spec, probe.action_spec_unbatched
+    finally:
+        probe.close()
 
 
 def mlp_actor_critic(cfg: DictConfig, observation_spec, action_spec):

@@ -31,10 +31,9 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from beta_rl.distributions import policy_kl
-from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.trainers import checks
-from beta_rl.trainers.common import mlp_actor_critic, num_workers
+from beta_rl.trainers.common import mlp_actor_critic, on_policy_batch, task_specs
 from beta_rl.trainers.loop import Algorithm, Metrics
 
 __all__ = ["PPO", "explained_variance"]
@@ -78,13 +77,9 @@ class PPO(Algorithm):
     def __init__(self, cfg: DictConfig, device: torch.device) -> None:
         super().__init__(cfg, device)
         algo = cfg.algo
-        n_envs = num_workers(algo.num_workers) * int(algo.envs_per_worker)
-        # Whole time steps of every copy: frames_per_batch rounded up to a multiple of the copies.
-        self.frames_per_batch = math.ceil(int(algo.frames_per_batch) / n_envs) * n_envs
-        probe = make_env(cfg.env, num_envs=1, seed=int(cfg.seed))
-        self.action_spec = probe.action_spec_unbatched
-        nets, self.actor, critic = mlp_actor_critic(cfg, probe.observation_spec, self.action_spec)
-        probe.close()
+        self.frames_per_batch = on_policy_batch(algo)
+        observation_spec, self.action_spec = task_specs(cfg)
+        nets, self.actor, critic = mlp_actor_critic(cfg, observation_spec, self.action_spec)
         self.norm = nets.norm
         self.gae = GAE(
             gamma=float(algo.gamma),

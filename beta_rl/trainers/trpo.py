@@ -9,15 +9,12 @@ implementations (Tianshou, sb3-contrib) use.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from omegaconf import DictConfig
 
-from beta_rl.envs import make_env
 from beta_rl.objectives.trpo import TRPOLoss
 from beta_rl.trainers import checks
-from beta_rl.trainers.common import mlp_actor_critic, num_workers
+from beta_rl.trainers.common import mlp_actor_critic, on_policy_batch, task_specs
 from beta_rl.trainers.loop import Algorithm, Metrics
 
 __all__ = ["TRPO", "build", "fit_critic"]
@@ -57,13 +54,9 @@ class TRPO(Algorithm):
     def __init__(self, cfg: DictConfig, device: torch.device) -> None:
         super().__init__(cfg, device)
         algo = cfg.algo
-        n_envs = num_workers(algo.num_workers) * int(algo.envs_per_worker)
-        # Whole time steps of every copy: frames_per_batch rounded up to a multiple of the copies.
-        self.frames_per_batch = math.ceil(int(algo.frames_per_batch) / n_envs) * n_envs
-        probe = make_env(cfg.env, num_envs=1, seed=int(cfg.seed))
-        self.action_spec = probe.action_spec_unbatched
-        self.actor, critic, self.norm = build(cfg, probe.observation_spec, self.action_spec)
-        probe.close()
+        self.frames_per_batch = on_policy_batch(algo)
+        observation_spec, self.action_spec = task_specs(cfg)
+        self.actor, critic, self.norm = build(cfg, observation_spec, self.action_spec)
         self.loss = make_loss(cfg, self.actor, critic).to(device)
         self.critic_optim = torch.optim.Adam(critic.parameters(), lr=float(algo.lr_critic))
         self.optimizers = {"critic_optim": self.critic_optim}
