@@ -22,7 +22,6 @@ from typing import Any, ClassVar
 import torch
 from omegaconf import DictConfig
 from tensordict.nn import TensorDictModule
-from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 
@@ -30,6 +29,7 @@ from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.models import RunningNorm
 from beta_rl.objectives.acer import ACERLoss
+from beta_rl.objectives.acer_fast import ACERFastUpdate
 from beta_rl.policies import action_bounds
 from beta_rl.trainers import checks
 from beta_rl.trainers.common import mlp_actor_critic, num_workers
@@ -112,6 +112,7 @@ class ACER(Algorithm):
             checks.number(cfg, f"algo.{key}", 0.0)
         checks.number(cfg, "algo.average_decay", 0.0, 1.0, open_low=False)
         checks.boolean(cfg, "algo.use_opc")
+        checks.boolean(cfg, "algo.compile")
 
     def __init__(self, cfg: DictConfig, device: torch.device) -> None:
         super().__init__(cfg, device)
@@ -130,6 +131,8 @@ class ACER(Algorithm):
         )
         probe.close()
         self.loss = make_loss(cfg, self.actor, value, advantage).to(device)
+        # TorchRL's target updater, registered with the loss; its step is the fast update's
+        # soft_update (the same lerp), so it is not called.
         self.average = SoftUpdate(self.loss, eps=float(algo.average_decay))
         loss = self.loss
         self.actor_params = [
@@ -144,6 +147,17 @@ class ACER(Algorithm):
         # One Adam for the whole network (policy, V and A), hence one algo.lr.
         self.optim = torch.optim.Adam(self.actor_params + self.critic_params, lr=float(algo.lr))
         self.optimizers = {"optim": self.optim}
+        # The update (issue 19): ACERFastUpdate computes ACERLoss.forward's losses and gradients
+        # over plain tensors (tests/test_acer_fast.py: the same to 1e-5), then clipping, the NaN
+        # guard (check_finite, naming this iteration), Adam, the soft update and the buffer sync.
+        self.fast = ACERFastUpdate(
+            self.loss,
+            self.optim,
+            average_decay=float(algo.average_decay),
+            max_grad_norm=self.max_grad_norm,
+            check=self.check_finite,
+            compile=bool(algo.get("compile", False)),
+        )
         capacity = max(n_envs, int(algo.buffer_frames) // self.seg_len)
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(capacity, device=device), batch_size=self.per_update
@@ -152,31 +166,11 @@ class ACER(Algorithm):
         self._replay_noted = False  # the buffer outgrew checkpoint.replay_mb (said once)
 
     def _step(self, segments) -> Metrics:
-        """One gradient update on ``segments``, then the average policy network's."""
-        out = self.loss(segments)
-        self.optim.zero_grad(set_to_none=True)
-        (out["loss_objective"] + out["loss_critic"]).backward()
-        # Clipped apart: the critic's gradient grows with the returns' scale and, clipped
-        # together, would shrink the policy's step with it.
-        actor_norm = nn.utils.clip_grad_norm_(self.actor_params, self.max_grad_norm)
-        critic_norm = nn.utils.clip_grad_norm_(self.critic_params, self.max_grad_norm)
-        self.check_finite(
-            {
-                "loss_objective": out["loss_objective"],
-                "loss_critic": out["loss_critic"],
-                "grad_norm_actor": actor_norm,
-                "grad_norm_critic": critic_norm,
-            }
-        )
-        self.optim.step()
-        self.average.step()
-        self.loss.sync_average_buffers()
-        logged = (k for k in self.loss.out_keys if k != "loss_objective")
-        return {
-            **{f"acer/{k}": out[k].item() for k in logged},
-            "acer/grad_norm_actor": actor_norm.item(),
-            "acer/grad_norm_critic": critic_norm.item(),
-        }
+        """One gradient update on ``segments``, then the average policy network's
+        (:class:`~beta_rl.objectives.acer_fast.ACERFastUpdate`; the policy and the critics are
+        clipped apart: the critic's gradient grows with the returns' scale and, clipped
+        together, would shrink the policy's step with it)."""
+        return {f"acer/{k}": v for k, v in self.fast(segments).items()}
 
     def update(self, batch) -> list[Metrics]:
         batch = batch.reshape(-1, batch.shape[-1])  # [envs, time]: one segment per copy

@@ -20,3 +20,5 @@ entropy_coeff: 0.001       # entropy bonus (thesis §4)
 use_opc: true              # Q^opc in the policy gradient (Wang et al.), else Q^ret
 max_grad_norm: 40          # gradient-norm clipping, policy and critic apart (Wang et al. clip)
 hidden: [64, 64]           # tanh MLPs of the policy, V and A (this project's choice, as TRPO)
+compile: false             # torch.compile the fast update's loss (forward and backward; Beta and
+                           # the Gaussians; its first update compiles, tens of seconds on 2 cores)
