@@ -276,6 +276,7 @@ class ACERFastUpdate:
         self.fast_adam = fast_adam
         self._adam_params = None
         self._flat = None
+        self._shared = False  # the Adam state is shared by Hogwild learners (share_adam_state)
         self.actor_params = [
             p for p in loss.actor_network_params.values(True, True) if p.requires_grad
         ]
@@ -628,6 +629,28 @@ class ACERFastUpdate:
             offset += size
         self._flat = (steps, m, v, update)
 
+    def share_adam_state(self) -> bool:
+        """Move the optimizer's state (the flat buffers of :meth:`_adopt`) to shared memory, in
+        place, for Hogwild learners forked from this process (``algo.learners``): they all
+        update the same moments and step counts, and this process's optimizer (and its
+        ``state_dict``, which checkpoints save) holds them. False where the optimizer does not
+        take the flat path (each process then keeps its own state)."""
+        group = self._adam_group()
+        if group is None:
+            return False
+        params = self.actor_params + self.critic_params
+        state = self.optimizer.state
+        if (
+            self._flat is None
+            or state[params[0]].get("exp_avg") is not self._m_views[0]
+            or state[params[-1]].get("exp_avg_sq") is not self._v_views[-1]
+        ):
+            self._adopt(params)
+        for buf in self._flat[:3]:
+            buf.share_memory_()
+        self._shared = True
+        return True
+
     @torch.no_grad()
     def _adam_step(self, group: dict, params: list, flat_grad: torch.Tensor) -> None:
         """``torch.optim.Adam``'s update (the formulas of its single-tensor implementation) over
@@ -645,8 +668,8 @@ class ACERFastUpdate:
         lr, eps = group["lr"], group["eps"]
         steps.add_(1.0)
         lo, hi = steps.aminmax()
-        step = float(lo)
-        if float(hi) != step:
+        step = float(hi)
+        if float(lo) != step and not self._shared:  # Hogwild learners' increments may race
             raise RuntimeError("ACERFastUpdate: the Adam states have different step counts")
         m.lerp_(flat_grad, 1 - beta1)
         v.mul_(beta2).addcmul_(flat_grad, flat_grad, value=1 - beta2)

@@ -16,26 +16,41 @@ once), and the resumed run refills it before replaying again (``algo.replay_star
 
 from __future__ import annotations
 
+import io
+import os
+import queue
+import signal
 import sys
+import traceback
+from collections import deque
 from typing import Any, ClassVar
 
 import torch
+import torch.multiprocessing as mp
 from omegaconf import DictConfig
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 
+from beta_rl.checkpoint import rng_state, set_rng_state
 from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.models import RunningNorm
 from beta_rl.objectives.acer import ACERLoss
 from beta_rl.objectives.acer_fast import ACERFastUpdate
-from beta_rl.policies import action_bounds
-from beta_rl.trainers import checks
+from beta_rl.policies import action_bounds, param_keys
+from beta_rl.trainers import checks, common
 from beta_rl.trainers.common import mlp_actor_critic, num_workers
 from beta_rl.trainers.loop import Algorithm, Metrics
 
-__all__ = ["ACER", "build", "make_loss", "replay_bytes", "update_observation_statistics"]
+__all__ = [
+    "ACER",
+    "HogwildLearners",
+    "build",
+    "make_loss",
+    "replay_bytes",
+    "update_observation_statistics",
+]
 
 
 def replay_bytes(buffer: ReplayBuffer) -> int:
@@ -113,11 +128,15 @@ class ACER(Algorithm):
         checks.number(cfg, "algo.average_decay", 0.0, 1.0, open_low=False)
         checks.boolean(cfg, "algo.use_opc")
         checks.boolean(cfg, "algo.compile")
+        checks.integer(cfg, "algo.learners", 1)
 
     def __init__(self, cfg: DictConfig, device: torch.device) -> None:
         super().__init__(cfg, device)
         algo = cfg.algo
-        n_envs = num_workers(algo.num_workers) * int(algo.envs_per_worker)
+        self.learners = int(algo.get("learners", 1))
+        # learners > 1: each learner process steps its own algo.envs_per_worker copies
+        workers = 1 if self.learners > 1 else num_workers(algo.num_workers)
+        n_envs = workers * int(algo.envs_per_worker)
         self.seg_len = int(algo.segment_length)
         self.frames_per_batch = n_envs * self.seg_len
         self.per_update = min(int(algo.segments_per_update), n_envs)
@@ -164,6 +183,15 @@ class ACER(Algorithm):
         )
         self.updates = 0
         self._replay_noted = False  # the buffer outgrew checkpoint.replay_mb (said once)
+        self._learner_states: list | None = None  # learners > 1: from a checkpoint, for each
+
+    def make_collector(self, total_frames: int, seed: int):
+        """``algo.learners=1``: the loop's collector. More: :class:`HogwildLearners`, which
+        yields the batches the learner processes collected and learned from."""
+        if self.learners == 1:
+            return super().make_collector(total_frames, seed)
+        self.collector = HogwildLearners(self, total_frames // self.frames_per_batch, seed)
+        return self.collector
 
     def _step(self, segments) -> Metrics:
         """One gradient update on ``segments``, then the average policy network's
@@ -172,7 +200,9 @@ class ACER(Algorithm):
         together, would shrink the policy's step with it)."""
         return {f"acer/{k}": v for k, v in self.fast(segments).items()}
 
-    def update(self, batch) -> list[Metrics]:
+    def learn(self, batch) -> list[Metrics]:
+        """Store a collected batch ``[..., time]`` of segments and learn from it: each
+        on-policy update, then its Poisson(r) replays, then the observation statistics."""
         batch = batch.reshape(-1, batch.shape[-1])  # [envs, time]: one segment per copy
         data = batch.select(*self.loss.in_keys).to(self.device)
         self.buffer.extend(data)
@@ -185,15 +215,23 @@ class ACER(Algorithm):
                     replays += 1
         self.updates += len(infos)
         update_observation_statistics(self.norm, self.loss, data["observation"])
-        self.collector.update_policy_weights_()
         return [*infos, {"acer/replay_updates_per_batch": float(replays)}]
 
-    def extra_state(self) -> dict[str, Any]:
-        """The replay buffer, while it fits ``checkpoint.replay_mb``."""
+    def update(self, batch) -> list[Metrics]:
+        if self.learners > 1:  # the learners learned from it already: their metrics
+            infos, updates = self.collector.metrics
+            self.updates += updates
+            return infos
+        infos = self.learn(batch)
+        self.collector.update_policy_weights_()
+        return infos
+
+    def replay_state(self) -> dict | None:
+        """The replay buffer's state while it fits ``checkpoint.replay_mb``, else None."""
         limit = float(self.cfg.checkpoint.replay_mb) * 2**20
         size = replay_bytes(self.buffer)
         if 0 < size <= limit:
-            return {"replay": self.buffer.state_dict()}
+            return self.buffer.state_dict()
         if size > limit > 0 and not self._replay_noted:
             self._replay_noted = True
             print(
@@ -202,8 +240,220 @@ class ACER(Algorithm):
                 "hold no replay (a resumed run refills it)",
                 file=sys.stderr,
             )
-        return {"replay": None}
+        return None
+
+    def extra_state(self) -> dict[str, Any]:
+        """The replay buffer, while it fits ``checkpoint.replay_mb``; with ``algo.learners`` > 1
+        every learner's replay, RNG state and counters (``learners``), and no ``replay``."""
+        if self.learners > 1:
+            return {"replay": None, "learners": self.collector.states()}
+        return {"replay": self.replay_state()}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         if state.get("replay") is not None:
             self.buffer.load_state_dict(state["replay"])
+        learners = state.get("learners")
+        if self.learners > 1 and learners is not None and len(learners) == self.learners:
+            self._learner_states = list(learners)
+
+    # -- a Hogwild learner (algo.learners > 1), in its own process --------------------------------
+    def learner_main(
+        self, index: int, seed: int, state: bytes | None, tickets, commands, results, parent: int
+    ) -> None:
+        """Learner ``index``, forked from the main process: it collects with its own
+        ``algo.envs_per_worker`` copies of the task (seeded ``seed + 100·index``, then
+        :func:`~beta_rl.trainers.common.make_collector`'s ``+ 1000``) into its own replay
+        buffer, and updates the shared model in place (Hogwild; the parameters, the average
+        network, the observation statistics and Adam's moments are in shared memory). It takes
+        one ticket (the frame budget of all learners, in batches) per batch, sends each batch's
+        episode and policy statistics and update metrics to the main process, and answers its
+        ``state`` requests (replay, RNG, counters, as bytes) between batches; it ends on
+        ``stop`` or when the main process is gone."""
+        for signum in common._worker_signals():  # the main process decides the stop
+            signal.signal(signum, signal.SIG_IGN)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, common._worker_signals())
+
+        def alive() -> bool:
+            return os.getppid() == parent
+
+        def send(message) -> None:
+            while alive():
+                try:
+                    results.put(message, timeout=1.0)
+                    return
+                except queue.Full:
+                    continue
+
+        class NonFinite(Exception):
+            pass
+
+        def check(values: dict[str, torch.Tensor]) -> None:
+            bad = [f"{k}={float(v)}" for k, v in values.items() if not torch.isfinite(v).all()]
+            raise NonFinite(", ".join(bad))
+
+        collector = None
+        try:
+            self.fast.check = check
+            self.buffer = ReplayBuffer(
+                storage=LazyTensorStorage(self.buffer.storage.max_size, device=self.device),
+                batch_size=self.per_update,
+            )
+            self.updates, batches = 0, 0
+            torch.manual_seed(seed + 7919 * (index + 1))
+            if state is not None:
+                saved = torch.load(io.BytesIO(state), weights_only=False)
+                if saved["replay"] is not None:
+                    self.buffer.load_state_dict(saved["replay"])
+                set_rng_state(saved["rng"])
+                self.updates, batches = saved["updates"], saved["batches"]
+            collector = common.make_collector(
+                self.cfg.env,
+                self.actor,
+                workers=1,
+                envs_per_worker=int(self.cfg.algo.envs_per_worker),
+                frames_per_batch=self.frames_per_batch,
+                total_frames=-1,
+                seed=seed + 100 * index,
+            )
+            stream = iter(collector)
+            keep = [
+                "action",
+                *param_keys(self.cfg.dist.name),
+                ("next", "done"),
+                ("next", "episode_reward"),
+                ("next", "step_count"),
+            ]
+            wait = 0.0  # seconds to wait for a command: 0 while tickets are left
+            while alive():
+                try:
+                    command = commands.get(timeout=wait) if wait else commands.get_nowait()
+                except queue.Empty:
+                    command = None
+                if command == "stop":
+                    return
+                if command == "state":
+                    buf = io.BytesIO()
+                    torch.save(
+                        {
+                            "replay": self.replay_state(),
+                            "rng": rng_state(),
+                            "updates": self.updates,
+                            "batches": batches,
+                        },
+                        buf,
+                    )
+                    send(("state", index, buf.getvalue()))
+                    continue
+                with tickets.get_lock():
+                    granted = tickets.value > 0
+                    if granted:
+                        tickets.value -= 1
+                wait = 0.0 if granted else 1.0  # the budget is spent: wait for the main process
+                if not granted:
+                    continue
+                batch = next(stream)
+                before = self.updates
+                infos = self.learn(batch)
+                batches += 1
+                small = batch.reshape(-1, batch.shape[-1]).select(*keep).clone()
+                send(("batch", index, small, (infos, self.updates - before)))
+        except NonFinite as err:
+            send(("diverged", index, str(err)))
+        except BaseException:
+            send(("error", index, traceback.format_exc()))
+        finally:
+            if collector is not None:
+                collector.shutdown()
+
+
+class HogwildLearners:
+    """``algo.learners`` = N learner processes (Wang et al. 2016's and the thesis' asynchronous
+    setup; Hogwild, Recht et al. 2011), as the loop's collector: it yields, in arrival order,
+    the batches the learners collected and already learned from (:meth:`ACER.learner_main`),
+    ``batches`` of them over all learners, and holds each one's metrics in :attr:`metrics`
+    for :meth:`ACER.update`. The model, the average policy network, the observation statistics
+    and Adam's state are moved to shared memory before the learners are forked, so this
+    process evaluates and checkpoints the very tensors they update. :meth:`states` asks every
+    learner for its replay, RNG state and counters (for a checkpoint); :meth:`shutdown` stops
+    them. A learner's non-finite loss or gradient (found before its step) becomes the loop's
+    :class:`~beta_rl.errors.TrainingDiverged`; a learner's error or death, a ``RuntimeError``."""
+
+    def __init__(self, algo: ACER, batches: int, seed: int) -> None:
+        self.algo, self.remaining = algo, batches
+        for tensor in algo.loss.state_dict(keep_vars=True).values():
+            tensor.share_memory_()  # in place: every module and view of these storages follows
+        algo.fast.share_adam_state()
+        ctx = mp.get_context("fork")  # the learners start from this process's model at once
+        self.tickets = ctx.Value("q", batches)
+        self.results = ctx.Queue(maxsize=4 * algo.learners)
+        self.commands = [ctx.Queue() for _ in range(algo.learners)]
+        self.pending: deque = deque()
+        self.metrics: tuple[list[Metrics], int] = ([], 0)
+        states = algo._learner_states or [None] * algo.learners
+        parent = os.getpid()
+        self.processes = []
+        with common._signals_blocked():
+            for index in range(algo.learners):
+                proc = ctx.Process(
+                    target=algo.learner_main,
+                    args=(index, seed, states[index], self.tickets, self.commands[index]),
+                    kwargs={"results": self.results, "parent": parent},
+                    daemon=True,
+                    name=f"beta-rl-learner-{index}",
+                )
+                proc.start()
+                self.processes.append(proc)
+
+    def _next(self, pending: bool = True):
+        if pending and self.pending:
+            return self.pending.popleft()
+        while True:
+            try:
+                return self.results.get(timeout=1.0)
+            except queue.Empty:
+                for index, proc in enumerate(self.processes):
+                    if not proc.is_alive():
+                        raise RuntimeError(
+                            f"ACER learner {index} ended unexpectedly (exit code {proc.exitcode})"
+                        ) from None
+
+    def _raise(self, message) -> None:
+        kind, index, payload = message[:3]
+        if kind == "diverged":
+            raise self.algo.diverged(f"{payload} (learner {index})")
+        raise RuntimeError(f"ACER learner {index} failed:\n{payload}")
+
+    def __iter__(self):
+        while self.remaining > 0:
+            message = self._next()
+            if message[0] == "batch":
+                self.remaining -= 1
+                self.metrics = message[3]
+                yield message[2]
+            elif message[0] != "state":
+                self._raise(message)
+
+    def states(self) -> list[bytes]:
+        """Every learner's state (bytes of its replay, RNG and counters), between its batches;
+        the batches that arrive meanwhile are kept for the loop."""
+        for commands in self.commands:
+            commands.put("state")
+        got: dict[int, bytes] = {}
+        while len(got) < len(self.commands):
+            message = self._next(pending=False)
+            if message[0] == "state":
+                got[message[1]] = message[2]
+            elif message[0] == "batch":
+                self.pending.append(message)
+            else:
+                self._raise(message)
+        return [got[index] for index in range(len(self.commands))]
+
+    def shutdown(self) -> None:
+        for commands in self.commands:
+            commands.put("stop")
+        for proc in self.processes:
+            proc.join(timeout=30)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()

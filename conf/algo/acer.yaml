@@ -22,3 +22,6 @@ max_grad_norm: 40          # gradient-norm clipping, policy and critic apart (Wa
 hidden: [64, 64]           # tanh MLPs of the policy, V and A (this project's choice, as TRPO)
 compile: false             # torch.compile the fast update's loss (forward and backward; Beta and
                            # the Gaussians; its first update compiles, tens of seconds on 2 cores)
+learners: 1                # Hogwild learner processes (Wang et al.'s asynchronous setup), each with
+                           # its own envs_per_worker copies and replay, updating one shared model;
+                           # > 1 ignores num_workers; runs are reproducible only with 1
