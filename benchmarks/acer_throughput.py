@@ -18,6 +18,11 @@ the same seed for each path), segments are collected with the policy, and then:
     python benchmarks/acer_throughput.py --profile               # cProfile top entries per path
     python benchmarks/acer_throughput.py --compile               # also the torch.compile path
     python benchmarks/acer_throughput.py --cli --ratios 4 --workers 1   # whole beta-rl runs
+    python benchmarks/acer_throughput.py --cli --ratios 4 --learners 1 2  # algo.learners 1 vs 2
+
+The default run ends with whole ``beta-rl`` runs of IDP at r = 4 with ``algo.learners`` 1 and 2
+(``--learner-frames``, 0: none; each in a child process, alternating, ``--learner-rounds``):
+end-to-end env steps/s and updates/s over all learners.
 
 The learner runs with ``torch.set_num_threads(1)``, as the trainer does.
 """
@@ -301,6 +306,8 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cli", action="store_true", help="the whole-run benchmark instead")
+    parser.add_argument("--learner-frames", type=int, default=16000)
+    parser.add_argument("--learner-rounds", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(1)
     load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
@@ -310,9 +317,40 @@ def main() -> None:
         f"load average {', '.join(f'{x:.2f}' for x in load)}; {time.strftime('%Y-%m-%d %H:%M')}"
     )
     side_by_side(args)
+    if args.learner_frames > 0:
+        learners_side_by_side(
+            "inverted_double_pendulum", "beta", args.learner_frames, args.ratio, args.learner_rounds
+        )
 
 
-def run_cli(env: str, dist: str, frames: int, ratio: float, workers: int) -> dict[str, float]:
+def learners_side_by_side(env: str, dist: str, frames: int, ratio: float, rounds: int) -> None:
+    """Whole runs with ``algo.learners`` 1 (the default collector) and 2, alternating."""
+    print(
+        f"\n== end to end, beta-rl runs: {env}, dist={dist}, replay_ratio={ratio}, {frames} frames"
+    )
+    rates: dict[int, list] = {1: [], 2: []}
+    for _ in range(rounds):
+        for n in (1, 2):
+            rates[n].append(run_cli(env, dist, frames, ratio, None, learners=n))
+    for n in (1, 2):
+        steps = [r["steps_per_s"] for r in rates[n]]
+        ups = [r["updates_per_s"] for r in rates[n]]
+        ratio_text = ""
+        if n == 2:
+            ratios = [
+                a["steps_per_s"] / b["steps_per_s"] for a, b in zip(rates[2], rates[1], strict=True)
+            ]
+            ratio_text = f"; ratio to learners=1 per round: {', '.join(f'{x:.2f}' for x in ratios)}"
+        print(
+            f"  learners={n}: env steps/s {', '.join(f'{x:.0f}' for x in steps)}; updates/s "
+            f"{', '.join(f'{x:.1f}' for x in ups)}{ratio_text}",
+            flush=True,
+        )
+
+
+def run_cli(
+    env: str, dist: str, frames: int, ratio: float, workers: int | None, learners: int = 1
+) -> dict[str, float]:
     """One ``beta-rl`` run in a fresh process; its rates from ``metrics.csv``."""
     from beta_rl.loggers import read_metrics
 
@@ -328,7 +366,8 @@ def run_cli(env: str, dist: str, frames: int, ratio: float, workers: int) -> dic
                 f"replay_ratio={ratio}",
                 f"total_frames={frames}",
                 "algo.replay_start_frames=0",
-                f"algo.num_workers={workers}",
+                *([f"algo.num_workers={workers}"] if workers is not None else []),
+                f"algo.learners={learners}",
                 "logger=csv",
                 "log_interval_frames=1",  # one row per batch: the loop time is their sum
                 f"eval.interval_frames={10 * frames}",
@@ -347,7 +386,8 @@ def run_cli(env: str, dist: str, frames: int, ratio: float, workers: int) -> dic
     return {
         "steps_per_s": done / loop,
         "updates_per_s": updates / loop,
-        "updates_per_update_s": updates / update_time,
+        # learners > 1 learn in their own processes: the loop's update time is ~0 there
+        "updates_per_update_s": updates / update_time if update_time > 1e-3 else float("nan"),
         "whole_run_steps_per_s": done / wall,
         "updates": updates,
     }
@@ -363,24 +403,26 @@ def main_cli(argv: list[str]) -> None:
     parser.add_argument("--frames", type=int, default=24000)
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.25, 1.0, 4.0])
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--learners", type=int, nargs="+", default=[1])
     args = parser.parse_args(argv)
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__}; env={args.env} dist={args.dist} frames={args.frames}"
     )
     print(
-        f"{'workers':>7} {'ratio':>5} | {'env steps/s':>11} {'updates/s':>9} "
+        f"{'learners':>8} {'workers':>7} {'ratio':>5} | {'env steps/s':>11} {'updates/s':>9} "
         f"{'updates/s (update time only)':>28} {'whole-run steps/s':>17} {'updates':>7}"
     )
-    for workers in args.workers:
-        for ratio in args.ratios:
-            r = run_cli(args.env, args.dist, args.frames, ratio, workers)
-            print(
-                f"{workers:>7} {ratio:>5g} | {r['steps_per_s']:>11,.0f} {r['updates_per_s']:>9,.1f} "
-                f"{r['updates_per_update_s']:>28,.1f} {r['whole_run_steps_per_s']:>17,.0f} "
-                f"{r['updates']:>7,.0f}",
-                flush=True,
-            )
+    for learners in args.learners:
+        for workers in args.workers if learners == 1 else [1]:
+            for ratio in args.ratios:
+                r = run_cli(args.env, args.dist, args.frames, ratio, workers, learners)
+                print(
+                    f"{learners:>8} {workers:>7} {ratio:>5g} | {r['steps_per_s']:>11,.0f} {r['updates_per_s']:>9,.1f} "
+                    f"{r['updates_per_update_s']:>28,.1f} {r['whole_run_steps_per_s']:>17,.0f} "
+                    f"{r['updates']:>7,.0f}",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":
