@@ -16,11 +16,13 @@ once), and the resumed run refills it before replaying again (``algo.replay_star
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import queue
 import signal
 import sys
+import time
 import traceback
 from collections import deque
 from typing import Any, ClassVar
@@ -329,8 +331,8 @@ class ACER(Algorithm):
                     command = commands.get(timeout=wait) if wait else commands.get_nowait()
                 except queue.Empty:
                     command = None
-                if command == "stop":
-                    return
+                if command == "stop":  # (what it sent is flushed at exit: the main process
+                    return  # reads the queue until its learners have ended)
                 if command == "state":
                     buf = io.BytesIO()
                     torch.save(
@@ -355,8 +357,10 @@ class ACER(Algorithm):
                 before = self.updates
                 infos = self.learn(batch)
                 batches += 1
-                small = batch.reshape(-1, batch.shape[-1]).select(*keep).clone()
-                send(("batch", index, small, (infos, self.updates - before)))
+                # as bytes, as the states: no tensor (and no file descriptor) crosses the queue
+                small = io.BytesIO()
+                torch.save(batch.reshape(-1, batch.shape[-1]).select(*keep).clone(), small)
+                send(("batch", index, small.getvalue(), (infos, self.updates - before)))
         except NonFinite as err:
             send(("diverged", index, str(err)))
         except BaseException:
@@ -364,6 +368,8 @@ class ACER(Algorithm):
         finally:
             if collector is not None:
                 collector.shutdown()
+            if not alive():  # nobody reads the queue: do not wait to flush it at exit
+                results.cancel_join_thread()
 
 
 class HogwildLearners:
@@ -429,7 +435,7 @@ class HogwildLearners:
             if message[0] == "batch":
                 self.remaining -= 1
                 self.metrics = message[3]
-                yield message[2]
+                yield torch.load(io.BytesIO(message[2]), weights_only=False)
             elif message[0] != "state":
                 self._raise(message)
 
@@ -450,10 +456,15 @@ class HogwildLearners:
         return [got[index] for index in range(len(self.commands))]
 
     def shutdown(self) -> None:
+        """Stop the learners, reading what they still send (a learner blocked on a full queue
+        then sees its ``stop``); one still running after 30 s is killed."""
         for commands in self.commands:
             commands.put("stop")
+        deadline = time.monotonic() + 30
+        while any(p.is_alive() for p in self.processes) and time.monotonic() < deadline:
+            with contextlib.suppress(Exception):  # what they send now is dropped
+                self.results.get(timeout=0.1)
         for proc in self.processes:
-            proc.join(timeout=30)
             if proc.is_alive():
                 proc.kill()
-                proc.join()
+            proc.join()
