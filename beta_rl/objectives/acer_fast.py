@@ -65,7 +65,21 @@ from beta_rl.objectives.acer import (
     trust_region_projection,
 )
 
-__all__ = ["ACERFastUpdate"]
+__all__ = ["ACERFastUpdate", "trained_parameters"]
+
+
+def trained_parameters(loss: ACERLoss) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """The trained tensors of ``loss``: the actor's, and the critic's (V and A), in the order the
+    optimizer and the fast update's flat buffers hold them."""
+    actor = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    critic = [
+        p
+        for params in (loss.value_network_params, loss.advantage_network_params)
+        for p in params.values(True, True)
+        if p.requires_grad
+    ]
+    return actor, critic
+
 
 #: The diagnostics an update returns, in the order of today's trainer (``ACERLoss.out_keys``
 #: without ``loss_objective``, then the two gradient norms).
@@ -277,15 +291,7 @@ class ACERFastUpdate:
         self._adam_params = None
         self._flat = None
         self._shared = False  # the Adam state is shared by Hogwild learners (share_adam_state)
-        self.actor_params = [
-            p for p in loss.actor_network_params.values(True, True) if p.requires_grad
-        ]
-        self.critic_params = [
-            p
-            for params in (loss.value_network_params, loss.advantage_network_params)
-            for p in params.values(True, True)
-            if p.requires_grad
-        ]
+        self.actor_params, self.critic_params = trained_parameters(loss)
         self._actor_numel = sum(p.numel() for p in self.actor_params)
         # The soft update's pairs: as SoftUpdate, every trained tensor of the actor; the
         # buffers (the running observation statistics) are copied (sync_average_buffers).

@@ -39,7 +39,7 @@ from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.models import RunningNorm
 from beta_rl.objectives.acer import ACERLoss
-from beta_rl.objectives.acer_fast import ACERFastUpdate
+from beta_rl.objectives.acer_fast import ACERFastUpdate, trained_parameters
 from beta_rl.policies import action_bounds, param_keys
 from beta_rl.trainers import checks, common
 from beta_rl.trainers.common import mlp_actor_critic, num_workers
@@ -155,16 +155,7 @@ class ACER(Algorithm):
         # TorchRL's target updater, registered with the loss; its step is the fast update's
         # soft_update (the same lerp), so it is not called.
         self.average = SoftUpdate(self.loss, eps=float(algo.average_decay))
-        loss = self.loss
-        self.actor_params = [
-            p for p in loss.actor_network_params.values(True, True) if p.requires_grad
-        ]
-        self.critic_params = [
-            p
-            for params in (loss.value_network_params, loss.advantage_network_params)
-            for p in params.values(True, True)
-            if p.requires_grad
-        ]
+        self.actor_params, self.critic_params = trained_parameters(self.loss)
         # One Adam for the whole network (policy, V and A), hence one algo.lr.
         self.optim = torch.optim.Adam(self.actor_params + self.critic_params, lr=float(algo.lr))
         self.optimizers = {"optim": self.optim}
