@@ -18,8 +18,9 @@ written to ``<run_dir>/FAILED``, and the sweep goes on; the command then exits w
 line naming the failed jobs.
 
 The CLI composes nothing itself and reads no command line: Hydra composes the config (for the
-run, after a probe of ``hydra.mode`` inside ``hydra.main``; and per job of a sweep) and raises what it cannot compose (an unknown option, key or
-override syntax), which :func:`main` prints as one line. The :class:`Preflight` callback checks a
+run, after a probe of ``hydra.mode`` inside ``hydra.main``; and per job of a sweep) and raises
+what it cannot compose (an unknown option, key or override syntax), which :func:`main` prints as
+one line. The :class:`Preflight` callback checks a
 single run (:func:`beta_rl.train.preflight`) before Hydra creates or rewrites its run directory;
 a sweep that Hydra cannot compose leaves no sweep directory behind.
 """
