@@ -645,6 +645,15 @@ class ACERFastUpdate:
         if group is None:
             return False
         params = self.actor_params + self.critic_params
+        self._ensure_adopted(params)
+        for buf in self._flat[:3]:
+            buf.share_memory_()
+        self._shared = True
+        return True
+
+    def _ensure_adopted(self, params: list) -> None:
+        """Make the optimizer's Adam state views of the flat buffers (again, if a
+        ``load_state_dict`` replaced it)."""
         state = self.optimizer.state
         if (
             self._flat is None
@@ -652,23 +661,13 @@ class ACERFastUpdate:
             or state[params[-1]].get("exp_avg_sq") is not self._v_views[-1]
         ):
             self._adopt(params)
-        for buf in self._flat[:3]:
-            buf.share_memory_()
-        self._shared = True
-        return True
 
     @torch.no_grad()
     def _adam_step(self, group: dict, params: list, flat_grad: torch.Tensor) -> None:
         """``torch.optim.Adam``'s update (the formulas of its single-tensor implementation) over
         the flat buffers of :meth:`_adopt`: m ← lerp(m, g, 1 − β₁), v ← β₂·v + (1 − β₂)·g²,
         θ ← θ − lr/(1 − β₁ᵗ) · m / (√v/√(1 − β₂ᵗ) + ε)."""
-        state = self.optimizer.state
-        if (
-            self._flat is None
-            or state[params[0]].get("exp_avg") is not self._m_views[0]
-            or state[params[-1]].get("exp_avg_sq") is not self._v_views[-1]
-        ):
-            self._adopt(params)
+        self._ensure_adopted(params)
         steps, m, v, update = self._flat
         beta1, beta2 = group["betas"]
         lr, eps = group["lr"], group["eps"]
