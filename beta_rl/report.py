@@ -632,7 +632,7 @@ def report_table(
 
 
 def report(
-    sweep_dir: str | Path,
+    sweep_dir: str | Path | Sequence[str | Path],
     metric: str = "eval/return",
     panel: str = "env",
     threshold: float | None = None,
@@ -646,19 +646,21 @@ def report(
     fraction of runs ending above τ, with its 95% band).
 
     Args:
-        sweep_dir: a sweep directory, or a curves CSV written by ``--curves``.
+        sweep_dir: a sweep directory or a curves CSV written by ``--curves``, or several of
+            them (their runs are put together, e.g. one sweep per task).
         metric: the curve (a sweep's; a CSV holds one).
         panel: ``env`` or an override key (e.g. ``replay_ratio``).
         threshold: the return to reach (default: the preset's, see :func:`summarize`).
         budget: cut the curves at these frames.
         reps: bootstrap replications.
-        out: the directory to write to (default: the sweep directory; for a CSV, the current
-            directory, as ``<csv stem>_report.md`` and ``.png``).
+        out: the directory to write to (default: the (first) sweep directory; for a CSV, the
+            current directory, as ``<csv stem>_report.md`` and ``.png``).
     """
     from rliable import library as rly
 
-    source = Path(sweep_dir)
-    curves = load_curves(source, metric, panel)
+    sources = _sources(sweep_dir)
+    source = sources[0]
+    curves = [c for s in sources for c in load_curves(s, metric, panel)]
     by_group: dict[tuple[str, str], list[Curve]] = defaultdict(list)
     for c in curves:
         by_group[(c.panel, c.label)].append(c)
@@ -738,15 +740,28 @@ def final_return(run_dir: str | Path, metric: str = "eval/return", last: int = L
     return float(np.mean(values))
 
 
-def export_curves(sweep_dir: str | Path, out: str | Path, metric: str = "eval/return") -> Path:
-    """Write the ``metric`` curve of every finished run under ``sweep_dir`` to one compact CSV
+def _sources(sweep_dir: str | Path | Sequence[str | Path]) -> list[Path]:
+    """One path, or several, as a list."""
+    if isinstance(sweep_dir, (str, Path)):
+        return [Path(sweep_dir)]
+    return [Path(s) for s in sweep_dir]
+
+
+def export_curves(
+    sweep_dir: str | Path | Sequence[str | Path], out: str | Path, metric: str = "eval/return"
+) -> Path:
+    """Write the ``metric`` curve of every finished run under ``sweep_dir`` (one sweep
+    directory, or several) to one compact CSV
     (``algo,env,dist,seed,frames,value,overrides``; a Gaussian's σ options in ``dist``, e.g.
     ``gaussian[sigma=tanh]``; the run's overrides as a JSON list, so that ``beta-rl-report
     OUT.csv`` groups the runs as the sweep did), small enough to commit beside the figures it
     makes. Values keep ``metrics.csv``'s 6 significant digits: the report of the CSV is the
     report of the sweep."""
     rows = [["algo", "env", "dist", "seed", "frames", "value", "overrides"]]
-    for run, overrides in _finished_runs(sweep_dir):
+    runs = [r for s in _sources(sweep_dir) for r in _finished_runs(s)]
+    if not runs:
+        raise FileNotFoundError(f"no finished runs under {', '.join(map(str, _sources(sweep_dir)))}")
+    for run, overrides in runs:
         cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
         options = ";".join(
             f"{k}={cfg.dist[k]}"
@@ -916,7 +931,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "sweep_dir",
         type=Path,
         nargs="+",
-        help="a sweep, or a curves CSV written by --curves (or, with --rollouts, runs)",
+        help="sweeps or curves CSVs written by --curves, put together (--tuning: one sweep;"
+        " --rollouts: run directories)",
     )
     parser.add_argument("--metric", default="eval/return")
     parser.add_argument("--panel", default="env", help="env, or an override key (replay_ratio)")
@@ -946,10 +962,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.reps < 1:
         parser.error(f"--reps {args.reps}: allowed: a positive number of replications")
+    if args.tuning and len(args.sweep_dir) != 1:
+        parser.error("--tuning: give one sweep directory")
     if args.curves:
-        if args.sweep_dir[0].suffix == ".csv":
-            parser.error("--curves: give a sweep directory, not a curves CSV")
-        print(f"wrote {export_curves(args.sweep_dir[0], args.curves, args.metric)}")
+        csvs = [s for s in args.sweep_dir if s.suffix == ".csv"]
+        if csvs:
+            parser.error(f"--curves: {csvs[0]} is a curves CSV; give sweep directories")
+        try:
+            print(f"wrote {export_curves(args.sweep_dir, args.curves, args.metric)}")
+        except FileNotFoundError as err:
+            print(f"beta-rl-report: error: {err}", file=sys.stderr)
+            sys.exit(2)
     if args.tuning:
         try:
             print(tuning(args.sweep_dir[0], args.write_tuned), end="")
@@ -964,11 +987,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             print(f"beta-rl-report: error: {err}", file=sys.stderr)
             sys.exit(2)
         return
-    if len(args.sweep_dir) != 1:
-        parser.error("give one sweep directory (several run directories only with --rollouts)")
     try:
         png, md = report(
-            args.sweep_dir[0],
+            args.sweep_dir,
             args.metric,
             args.panel,
             args.threshold,

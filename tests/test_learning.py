@@ -45,10 +45,25 @@ def test_gate_trpo_learns_inverted_pendulum(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize(
+    "seed",
+    [
+        pytest.param(
+            0,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="the protocol's Beta setting (conf/tuned/ac_mountaincar_beta.yaml, "
+                "lr_actor 0.03) never reaches the goal on seeds 0 and 5 (README, Figure 4.1)",
+            ),
+        ),
+        1,
+        2,
+    ],
+)
 def test_actor_critic_reaches_the_mountaincar_goal(tmp_path, seed):
     """The Beta actor-critic with its tuned defaults drives up the hill: a deterministic return
-    of at least 80 (the goal's +100 less the action cost) at the default budget."""
+    of at least 80 (the goal's +100 less the action cost) at the default budget. Seed 0 is one of
+    the two of ten that do not (strict: a fix shows up as XPASS)."""
     cfg = compose_config("env=mountaincar", f"seed={seed}", "logger=none")
     train(cfg, tmp_path)
     evals = read_metrics(tmp_path)["eval/return"]

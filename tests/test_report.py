@@ -158,6 +158,25 @@ def test_the_curves_csv_gives_the_same_table_as_its_sweep(tmp_path):
     assert "| all 2 | — | " in table and "normalized IQM: Beta" in table
 
 
+def test_several_sweeps_are_put_together(tmp_path, capsys):
+    """One sweep per task (as Figure 4.1's runs): the report and the curves CSV of both are
+    those of one sweep holding both tasks; no source is dropped."""
+    both = _sweep(tmp_path, seeds=4, envs=("pendulum", "mountaincar"), name="both")
+    pend = _sweep(tmp_path, seeds=4, envs=("pendulum",), name="pend")
+    mc = _sweep(tmp_path, seeds=4, envs=("mountaincar",), name="mc")
+    # _sweep draws the noise in order: "mc"'s curves are not "both"'s second half; so compare
+    # the split sweeps with a CSV of themselves, and the task count with the joint sweep.
+    csv = export_curves([pend, mc], tmp_path / "curves.csv")
+    assert len(csv_curves(csv)) == 16 == len(csv_curves(export_curves(both, tmp_path / "b.csv")))
+    _, md_dirs = report([pend, mc], reps=100, out=tmp_path / "dirs")
+    _, md_csv = report(csv, reps=100, out=tmp_path / "csv")
+    assert md_csv.read_text() == md_dirs.read_text()
+    assert "| mountaincar | dist=beta | 4 |" in md_dirs.read_text()
+    assert "| pendulum | dist=beta | 4 |" in md_dirs.read_text()
+    out = _table(capsys, pend, mc, "--out", tmp_path / "cli", "--curves", tmp_path / "c.csv")
+    assert "| all 2 | — | " in out and len(csv_curves(tmp_path / "c.csv")) == 16
+
+
 def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
     committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_1_curves.csv"
     out = _table(capsys, committed, "--out", tmp_path)
@@ -167,6 +186,8 @@ def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
     beta = [c for c in csv_curves(committed) if c.dist == "beta"]
     finals = sorted(np.mean(c.values[-3:]) for c in beta)
     assert f"| {np.mean(finals[2:8]):.1f} [" in rows[0]  # IQM of 10: the middle 6 (trim 2.5 → 2)
+    mc = [r for r in out.splitlines() if r.startswith("| mountaincar | dist=")]
+    assert len(mc) == 2 and all("| 10 | 200,000 |" in r and "| 80 |" in r for r in mc)
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):

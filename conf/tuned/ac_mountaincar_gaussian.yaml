@@ -1,0 +1,9 @@
+# @package _global_
+# Chosen by `beta-rl-report --tuning` from the sweep fig4_1_tune_mc/run:
+# the best mean final return (94.9) over seeds 100,101,102 among 40 settings.
+# Command-line overrides still win.
+algo:
+  lr_actor: 0.01
+dist:
+  sigma: tanh
+  sigma_init: 0.8
