@@ -80,6 +80,23 @@ def test_two_learners_train_one_model_to_the_budget_and_checkpoint_each_replay(t
     assert 0 < float(max(steps)) <= updates
 
 
+def test_the_replay_start_counts_the_frames_of_all_learners(tmp_path):
+    """replay_start_frames=1400 of a 1,500-frame budget: one learner would start replaying in
+    its last batch; with two, each starts when it holds its 700 (under a per-learner count
+    neither would, and every update would be on-policy: exactly 15 batches x 4 segments)."""
+    cfg = compose_config(
+        *TWO,
+        "algo.replay_start_frames=1400",
+        "replay_ratio=4",
+        "env=pendulum",
+        "total_frames=1500",
+        "eval.interval_frames=1500",
+    )
+    result = train(cfg, tmp_path)
+    assert result["frames"] == 1500
+    assert read_metrics(tmp_path)["train/updates"][-1][1] > 15 * 4
+
+
 def learner_updates(state) -> list[int]:
     return [torch.load(io.BytesIO(b), weights_only=False)["updates"] for b in state["learners"]]
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import os
 import queue
 import signal
@@ -143,7 +144,9 @@ class ACER(Algorithm):
         self.frames_per_batch = n_envs * self.seg_len
         self.per_update = min(int(algo.segments_per_update), n_envs)
         self.replay_ratio = float(cfg.replay_ratio)
-        self.replay_start = int(algo.replay_start_frames)
+        # replay_start_frames and buffer_frames count the frames of all learners: with N > 1
+        # each learner's own replay starts at, and holds, 1/N of them (as one learner would)
+        self.replay_start = math.ceil(int(algo.replay_start_frames) / self.learners)
         self.max_grad_norm = float(algo.max_grad_norm)
         probe = make_env(cfg.env, num_envs=1, seed=int(cfg.seed))
         self.action_spec = probe.action_spec_unbatched
@@ -170,7 +173,7 @@ class ACER(Algorithm):
             check=self.check_finite,
             compile=bool(algo.get("compile", False)),
         )
-        capacity = max(n_envs, int(algo.buffer_frames) // self.seg_len)
+        capacity = max(n_envs, int(algo.buffer_frames) // (self.seg_len * self.learners))
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(capacity, device=device), batch_size=self.per_update
         )

@@ -6,8 +6,10 @@ num_workers: auto          # collector processes (auto: one per CPU core; the pa
 envs_per_worker: 8         # copies of the task per worker, stepped as one batched env
 segment_length: 50         # steps per stored trajectory segment (Wang et al.: k = 50 on MuJoCo)
 segments_per_update: 1     # segments in each gradient update (the paper: one per worker update)
-buffer_frames: 100000      # replay capacity, in frames (stored as segments)
-replay_start_frames: 10000 # no off-policy updates before the buffer holds this many frames
+buffer_frames: 100000      # replay capacity, in frames (stored as segments; with learners > 1,
+                           # all learners' replays together)
+replay_start_frames: 10000 # no off-policy updates before the buffer holds this many frames (with
+                           # learners > 1: before each learner's holds its 1/learners share)
 lr: 0.0003                 # one Adam for the whole network, policy, V and A (the paper samples
                            # log-uniform [1e-4, 5e-4])
 gamma: 0.995               # discount (thesis §4)
