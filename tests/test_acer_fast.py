@@ -138,12 +138,29 @@ def test_kernels_match_the_autograd_path(dist):
 
 @pytest.mark.parametrize("dist", DISTS)
 def test_updates_give_the_reference_parameters(dist):
+    check_updates(dist, compile=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dist", ["beta", "gaussian"])
+def test_compiled_updates_give_the_reference_parameters(dist):
+    # compile=True: the loss, its gradient (torch.func.grad) and the clipping as one compiled
+    # graph (20–70 s to compile on 2 shared cores); the same draws (eager's RNG).
+    check_updates(dist, compile=True)
+
+
+def check_updates(dist: str, compile: bool) -> None:
+    """Three updates of the fast path give the reference's diagnostics, parameters, average
+    network and Adam state."""
     loss_ref, batch = moved_loss(dist, 4)
     loss_fast, _ = moved_loss(dist, 4)  # the same networks, built again from the same seeds
     optim_ref, optim_fast = make_optim(loss_ref), make_optim(loss_fast)
     update = reference_update(loss_ref, optim_ref, SoftUpdate(loss_ref, eps=0.9), 0.5)
     SoftUpdate(loss_fast, eps=0.9)  # as the trainer builds it: init_ copies nothing new here
-    fast = ACERFastUpdate(loss_fast, optim_fast, average_decay=0.9, max_grad_norm=0.5)
+    fast = ACERFastUpdate(
+        loss_fast, optim_fast, average_decay=0.9, max_grad_norm=0.5, compile=compile
+    )
+    assert fast.compiled == compile
     for step in range(3):  # the clipping bound is small enough to be active
         torch.manual_seed(step)
         ref = update(batch)
@@ -193,16 +210,40 @@ def test_optimizer_state_loaded_from_a_checkpoint_is_used():
     assert optim.state[p0]["exp_avg"] is fast._m_views[0]
 
 
-def test_a_non_finite_loss_stops_before_the_step():
+@pytest.mark.parametrize(
+    "compile", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["eager", "compiled"]
+)
+def test_a_non_finite_loss_stops_before_the_step(compile):
     loss, batch = moved_loss("beta", 6)
     calls = []
-    fast = ACERFastUpdate(loss, make_optim(loss), check=calls.append)
+    fast = ACERFastUpdate(loss, make_optim(loss), check=calls.append, compile=compile)
+    assert fast.compiled == compile
     batch["next", "reward"][0, 0] = float("nan")
     before = [p.clone() for p in trained(loss)]
     with pytest.raises(FloatingPointError):
         fast(batch)
     assert calls and not torch.isfinite(calls[0]["loss_critic"])
     assert all(torch.equal(a, b) for a, b in zip(before, trained(loss), strict=True))
+
+
+def test_a_compile_that_cannot_work_falls_back_to_the_eager_update():
+    # E.g. no C++ compiler for inductor's CPU code: the first call warns and the eager fast
+    # path computes the same update.
+    loss_a, batch = moved_loss("beta", 10)
+    loss_b, _ = moved_loss("beta", 10)
+    compiled = ACERFastUpdate(loss_a, make_optim(loss_a), compile=True)
+    eager = ACERFastUpdate(loss_b, make_optim(loss_b))
+    assert compiled.compiled
+
+    def broken(tensors):
+        raise RuntimeError("InvalidCxxCompiler: no working C++ compiler found")
+
+    compiled._step = broken
+    torch.manual_seed(0)
+    with pytest.warns(RuntimeWarning, match="algo.compile=true failed .*InvalidCxxCompiler"):
+        ours = compiled(batch)
+    torch.manual_seed(0)
+    assert ours == eager(batch) and not compiled.compiled
 
 
 def test_an_unknown_network_layout_falls_back_to_the_reference():
@@ -296,24 +337,3 @@ def test_image_observations_match_the_reference(dist):
     ref_a = torch.cat([b.reshape(-1) for _, b in pairs])
     assert ((ours_a - ref_a).norm() / ref_a.norm()).item() < RTOL
     assert ((ours_a - ref_a).abs().max() / ref_a.abs().max()).item() < RTOL
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("dist", ["beta", "gaussian"])
-def test_the_compiled_loss_matches_the_reference(dist):
-    # torch.compile of the loss (20–70 s on 2 shared cores): the same draws (eager's RNG) and
-    # the same losses and gradients as the reference, over two updates' worth of batches.
-    loss, batch = moved_loss(dist, 9)
-    fast = ACERFastUpdate(loss, make_optim(loss), compile=True)
-    assert fast.compiled
-    params = trained(loss)
-    for seed in (0, 1):
-        torch.manual_seed(seed)
-        ref = loss(batch)
-        ref_grads = torch.autograd.grad(ref["loss_objective"] + ref["loss_critic"], params)
-        torch.manual_seed(seed)
-        ours = fast.losses(batch)
-        our_grads = torch.autograd.grad(ours["loss_objective"] + ours["loss_critic"], params)
-        for key in loss.out_keys:
-            torch.testing.assert_close(ours[key], ref[key], rtol=RTOL, atol=1e-7, msg=key)
-        assert max(relative_errors(our_grads, ref_grads)) < RTOL

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from collections.abc import Callable, Sequence
 
 import torch
@@ -56,6 +57,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
 from torch import distributions as D
 from torch import nn
+from torch.func import functional_call, grad
 
 from beta_rl.distributions import BoundedNormal, ScaledBeta, policy_entropy, policy_kl
 from beta_rl.objectives.acer import (
@@ -216,6 +218,19 @@ class _NormalKernel:
         return x.clamp(self.low, self.high) if self.clip == "action" else x
 
 
+class _Networks(nn.Module):
+    """The policy, V and A of an :class:`ACERFastUpdate` as one module whose ``forward`` is its
+    ``_core``: ``functional_call`` on it swaps the trained tensors of all three at once."""
+
+    def __init__(self, fast: ACERFastUpdate) -> None:
+        super().__init__()
+        self.policy, self.value, self.advantage = fast._policy, fast._value, fast._advantage
+        self._fast = [fast]  # not a submodule
+
+    def forward(self, *tensors):
+        return self._fast[0]._core(*tensors)
+
+
 def _kernel(dist_class: type, kwargs: dict, like: torch.Tensor):
     """The closed-form kernel of a distribution, or None (the generic autograd path); its
     bounds in the dtype and on the device of ``like`` (as the distributions cast them)."""
@@ -261,12 +276,17 @@ class ACERFastUpdate:
         use_kernels: compute log π, H, KL and their φ-gradients in closed form for
             ``ScaledBeta`` and ``BoundedNormal`` (:attr:`kernel`); False, or any other
             distribution: the distribution objects and ``autograd.grad``.
-        compile: ``torch.compile`` the loss (forward and backward) where a closed-form kernel
-            serves the distribution (one graph, no breaks; elsewhere ignored, see
-            :attr:`compiled`). Random draws keep eager's generator (inductor's
-            ``fallback_random``), so the compiled loss agrees with the reference as the eager
-            one does. The first update compiles (about 20–70 s on 2 shared CPU cores), and each
-            new batch shape compiles again; off by default.
+        compile: where a closed-form kernel serves the distribution and Adam takes the flat
+            path (elsewhere ignored, see :attr:`compiled`), ``torch.compile`` one graph of the
+            loss, its gradient (``torch.func.grad`` over ``functional_call``: the backward pass
+            is traced into the graph, no autograd graph at run time) and the clipping
+            (:meth:`_gradient`); the finiteness check, Adam and the soft update follow in eager
+            mode as on the other path. Random draws keep eager's generator (inductor's
+            ``fallback_random``), so the compiled update agrees with the reference as the eager
+            one does. The first update compiles (3–70 s on 2 shared CPU cores, depending on
+            inductor's cache), and each new batch shape compiles again; if that first compile
+            fails (e.g. no C++ compiler), a warning says so and the eager path runs. Off by
+            default; the long ACER presets turn it on.
     """
 
     def __init__(
@@ -305,9 +325,17 @@ class ACERFastUpdate:
         self._buffer_sources = [source[k] for k in loss._buffer_keys]
         self.kernel = None
         self.fused = self._build()
-        self.compiled = bool(compile and self.fused and self.kernel is not None)
+        self.compiled = bool(
+            compile and self.fused and self.kernel is not None and self._adam_group() is not None
+        )
+        self._step_ran = False  # the compiled step has run once (it compiled)
         if self.compiled:
-            self._core = torch.compile(self._core, dynamic=False, options={"fallback_random": True})
+            self._networks = _Networks(self)
+            named = {id(p): n for n, p in self._networks.named_parameters()}
+            self._names = [named[id(p)] for p in self.actor_params + self.critic_params]
+            self._step = torch.compile(
+                self._gradient, dynamic=False, options={"fallback_random": True}
+            )
 
     # -- the networks as plain modules -----------------------------------------------------------
     def _build(self) -> bool:
@@ -375,10 +403,14 @@ class ACERFastUpdate:
         if not self.fused:
             out = self.loss(batch)
             return {k: out[k] for k in self.loss.out_keys}
+        return self._core(*self._tensors(batch))
+
+    def _tensors(self, batch: TensorDictBase) -> tuple:
+        """The arguments of :meth:`_core`: the batch's tensors."""
         keys = self.loss.tensor_keys
         nxt = batch.get("next")
         shape = batch.batch_size
-        return self._core(
+        return (
             [batch.get(k) for k in self._obs_keys],
             [nxt.get(k) for k in self._obs_keys],
             batch.get(keys.action),
@@ -388,6 +420,33 @@ class ACERFastUpdate:
             nxt.get(keys.terminated).reshape(shape),
             nxt.get(keys.done).reshape(shape),
         )
+
+    def _gradient(self, tensors: tuple) -> tuple:
+        """``compile=True``: :meth:`_core`, the gradient of ``loss_objective + loss_critic``
+        with respect to the trained tensors (``torch.func.grad`` over ``functional_call``, so
+        that the backward pass is part of the one compiled graph, with no autograd graph at run
+        time), the flat gradient clipped (actor and critics apart) and the two norms before
+        clipping. Returns (clipped flat gradient, actor norm, critic norm, :meth:`_core`'s
+        outputs detached)."""
+        params = {n: p.detach() for n, p in zip(self._names, self.actor_params + self.critic_params)}
+
+        def total(values: dict[str, torch.Tensor]):
+            out = functional_call(self._networks, values, tensors)
+            return out["loss_objective"] + out["loss_critic"], out
+
+        grads, out = grad(total, has_aux=True)(params)
+        flat = torch.cat([grads[n].reshape(-1) for n in self._names])
+        na = self._actor_numel
+        actor, critic = flat[:na], flat[na:]
+        actor_norm = torch.linalg.vector_norm(actor)
+        critic_norm = torch.linalg.vector_norm(critic)
+        flat = torch.cat(
+            [
+                actor * (self.max_grad_norm / (actor_norm + 1e-6)).clamp(max=1.0),
+                critic * (self.max_grad_norm / (critic_norm + 1e-6)).clamp(max=1.0),
+            ]
+        )
+        return flat, actor_norm, critic_norm, {k: v.detach() for k, v in out.items()}
 
     def _core(
         self,
@@ -536,6 +595,27 @@ class ACERFastUpdate:
         """One update: losses, gradients, clipping (actor and critics apart), the finiteness
         check, the optimizer step, the soft update and the buffer sync. Returns the trainer's
         diagnostics (:data:`METRICS`) as floats."""
+        if self.compiled:
+            adam = self._adam_group()
+            if adam is not None:
+                try:
+                    flat, actor_norm, critic_norm, out = self._step(self._tensors(batch))
+                except Exception as err:  # noqa: BLE001  (the compiler, not the maths)
+                    if self._step_ran:
+                        raise
+                    # The first call compiles; where that cannot work (no C++ compiler for
+                    # inductor's CPU code, ...), the eager path computes the same update.
+                    warnings.warn(
+                        f"ACER: algo.compile=true failed ({type(err).__name__}: "
+                        f"{str(err).splitlines()[0] if str(err) else ''}); using the eager "
+                        "fast update",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+                    self.compiled = False
+                    return self(batch)
+                self._step_ran = True
+                return self._apply(adam, flat, out, actor_norm, critic_norm)
         out = self.losses(batch)
         total = out["loss_objective"] + out["loss_critic"]
         params = self.actor_params + self.critic_params
@@ -549,6 +629,7 @@ class ACERFastUpdate:
         else:
             self.optimizer.zero_grad(set_to_none=True)
             total.backward()
+        flat = None
         if adam is not None:  # one flat gradient: clipping and Adam are a few ops on it
             flat = torch.cat([g.reshape(-1) for g in grads])
             na = self._actor_numel
@@ -557,6 +638,11 @@ class ACERFastUpdate:
             na = len(self.actor_params)
             grads = [p.grad for p in params]
             actor_norm, critic_norm = self._clip(grads[:na], grads[na:])
+        return self._apply(adam, flat, out, actor_norm, critic_norm)
+
+    def _apply(self, adam, flat, out, actor_norm, critic_norm) -> dict[str, float]:
+        """The finiteness check, then the step (Adam over the flat gradient, or
+        ``optimizer.step()`` on ``.grad``), the soft update and the diagnostics as floats."""
         values = torch.stack(
             [out["loss_objective"].detach(), out["loss_critic"].detach(), actor_norm, critic_norm]
         )
@@ -569,7 +655,7 @@ class ACERFastUpdate:
         if adam is None:
             self.optimizer.step()
         else:
-            self._adam_step(adam, params, flat)
+            self._adam_step(adam, self.actor_params + self.critic_params, flat)
         self.soft_update()
         metrics = torch.stack([out[k].detach() for k in METRICS[:-2]] + [actor_norm, critic_norm])
         return dict(zip(METRICS, metrics.tolist(), strict=True))

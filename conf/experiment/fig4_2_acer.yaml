@@ -13,6 +13,9 @@ experiment:
   frames:
     full: ${env.total_frames}  # 1,000,000 per job
     quick: 1600
+  compile:                     # algo.compile, per scale: the one compiled update graph (4–5x
+    full: true                 # the updates/s of the reference, benchmarks/RESULTS.md) pays for its
+    quick: false               # first-update compile only in long runs
   eval_every:
     full: 20000
     quick: 800
@@ -31,6 +34,7 @@ total_frames: ${experiment.frames.${experiment.scale}}
 replay_ratio: 8
 algo:
   lr: ${loguniform:1e-4,5e-4,${seed}}  # log-uniform in [1e-4, 5e-4], drawn from the seed
+  compile: ${experiment.compile.${experiment.scale}}
 eval:
   interval_frames: ${experiment.eval_every.${experiment.scale}}
 

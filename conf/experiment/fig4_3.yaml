@@ -14,6 +14,9 @@ experiment:
   frames:
     full: ${env.total_frames}  # 500,000 per job
     quick: 1600
+  compile:                     # algo.compile, per scale: the one compiled update graph (4–5x
+    full: true                 # the updates/s of the reference, benchmarks/RESULTS.md) pays for its
+    quick: false               # first-update compile only in long runs
   eval_every:
     full: 10000
     quick: 800
@@ -29,6 +32,7 @@ experiment:
 total_frames: ${experiment.frames.${experiment.scale}}
 algo:
   lr: ${loguniform:1e-4,5e-4,${seed}}
+  compile: ${experiment.compile.${experiment.scale}}
   num_workers: 1
   envs_per_worker: 16
 eval:
