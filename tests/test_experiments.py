@@ -29,9 +29,9 @@ PRESETS = {
             "seed": "100,101,102",
         },
     ),
-    "fig4_2_trpo": ("trpo", {"dist": "beta,gaussian", "seed": "0,1,2"}),
-    "fig4_2_acer": ("acer", {"dist": "beta,gaussian", "seed": "0,1,2"}),
-    "fig4_3": ("acer", {"replay_ratio": "0.25,1,4", "dist": "beta,gaussian", "seed": "0,1,2"}),
+    "fig4_2_trpo": ("trpo", {"dist": "beta,gaussian", "seed": "0,1,2,3,4,5,6,7,8,9"}),
+    "fig4_2_acer": ("acer", {"dist": "beta,gaussian", "seed": "0,1,2,3,4,5,6,7,8,9"}),
+    "fig4_3": ("acer", {"replay_ratio": "0.25,1,4", "dist": "beta,gaussian", "seed": "0,1,2,3,4"}),
 }
 
 

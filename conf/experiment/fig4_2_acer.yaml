@@ -2,7 +2,8 @@
 # Figure 4.2, off-policy (thesis §4.2): ACER (replay ratio 8 as in the thesis' MuJoCo runs, c = 10,
 # δ = 1, Gaussian σ in [1e-4, h]) on InvertedPendulum, InvertedDoublePendulum and Humanoid; the
 # learning rate of each job drawn log-uniformly from [1e-4, 5e-4] (the paper's range),
-# reproducibly from its seed; 3 tasks × 2 dists × 3 seeds.
+# reproducibly from its seed; 3 tasks × 2 dists × 10 seeds (0–9; for Humanoid at least 5:
+# `hydra.sweeper.params.env=humanoid hydra.sweeper.params.seed=0,1,2,3,4`).
 #   beta-rl -m +experiment=fig4_2_acer [experiment.scale=quick]
 defaults:
   - override /algo: acer
@@ -45,4 +46,4 @@ hydra:
     params:
       env: inverted_pendulum,inverted_double_pendulum,humanoid
       dist: beta,gaussian
-      seed: 0,1,2
+      seed: 0,1,2,3,4,5,6,7,8,9

@@ -1,7 +1,7 @@
 # @package _global_
 # Figure 4.2, on-policy (thesis §4.2): TRPO with modular_rl's battery settings (conf/algo/trpo.yaml:
 # max_kl 0.01, cg_damping 0.1, GAE 0.995/0.97, 64-64 tanh; frames per batch per task) on
-# InvertedPendulum, InvertedDoublePendulum and Humanoid; 3 tasks × 2 dists × 3 seeds.
+# InvertedPendulum, InvertedDoublePendulum and Humanoid; 3 tasks × 2 dists × 10 seeds (0–9).
 #   beta-rl -m +experiment=fig4_2_trpo [experiment.scale=quick]
 defaults:
   - override /algo: trpo
@@ -46,4 +46,4 @@ hydra:
     params:
       env: inverted_pendulum,inverted_double_pendulum,humanoid
       dist: beta,gaussian
-      seed: 0,1,2
+      seed: 0,1,2,3,4,5,6,7,8,9

@@ -1,7 +1,7 @@
 # @package _global_
 # Figure 4.3 (thesis §4.3): ACER on the off-road ATV task at replay ratios 0.25, 1 and 4, Beta
 # against Gaussian; the learning rate drawn log-uniformly from [1e-4, 5e-4] per job from its seed;
-# 3 ratios × 2 dists × 3 seeds. One collector process with 16 vehicles: the batched task is cheap,
+# 3 ratios × 2 dists × 5 seeds (0–4). One collector process with 16 vehicles: the batched task is cheap,
 # the learner is the cost, so two jobs can share 2 cores (hydra/launcher=joblib).
 #   beta-rl -m +experiment=fig4_3 [experiment.scale=quick]
 defaults:
@@ -45,4 +45,4 @@ hydra:
     params:
       replay_ratio: 0.25,1,4
       dist: beta,gaussian
-      seed: 0,1,2
+      seed: 0,1,2,3,4
