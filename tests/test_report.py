@@ -188,6 +188,9 @@ def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
     assert f"| {np.mean(finals[2:8]):.1f} [" in rows[0]  # IQM of 10: the middle 6 (trim 2.5 → 2)
     mc = [r for r in out.splitlines() if r.startswith("| mountaincar | dist=")]
     assert len(mc) == 2 and all("| 10 | 200,000 |" in r and "| 80 |" in r for r in mc)
+    # The README's claims table, C1 and C2 (point estimates; the intervals need --reps 2000).
+    assert "| mountaincar | — | 0.80 [" in out and "| 6.83 [" in out.split("| mountaincar | — |")[1]
+    assert "| pendulum | — | 0.43 [" in out and "| 1.05 [" in out.split("| pendulum | — |")[1]
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
