@@ -30,7 +30,7 @@ import logging
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 
@@ -124,6 +124,7 @@ class Curve:
     frames: np.ndarray
     values: np.ndarray
     threshold: float | None = None  # the run config's experiment.thresholds.<env>, if any
+    overrides: dict[str, str] = field(default_factory=dict)  # what the label is made from
 
 
 def _labels(items: Sequence[tuple[str, dict[str, str]]], panel: str) -> list[str]:
@@ -201,8 +202,13 @@ def sweep_curves(sweep_dir: str | Path, metric: str = "eval/return", panel: str 
                 None if threshold is None else float(threshold),
             )
         )  # fmt: skip
-    for curve, label in zip(curves, _labels(items, panel), strict=True):
-        curve.label = label
+    return _labelled(curves, items, panel)
+
+
+def _labelled(curves: list[Curve], items: list, panel: str) -> list[Curve]:
+    """Give each curve its overrides and its group label (:func:`_labels` over all of them)."""
+    for curve, (_, overrides), label in zip(curves, items, _labels(items, panel), strict=True):
+        curve.overrides, curve.label = overrides, label
     return curves
 
 
@@ -231,9 +237,7 @@ def csv_curves(path: str | Path, panel: str = "env") -> list[Curve]:
         x, y = zip(*sorted(points), strict=True)
         name = dist.split("[", 1)[0]
         curves.append(Curve(key, "", seed, algo, env, name, np.array(x, float), np.array(y, float)))
-    for curve, label in zip(curves, _labels(items, panel), strict=True):
-        curve.label = label
-    return curves
+    return _labelled(curves, items, panel)
 
 
 @cache
@@ -661,6 +665,8 @@ def report(
     sources = _sources(sweep_dir)
     source = sources[0]
     curves = [c for s in sources for c in load_curves(s, metric, panel)]
+    if len(sources) > 1:  # one labelling over all sources: what tells their runs apart
+        curves = _labelled(curves, [(c.panel, c.overrides) for c in curves], panel)
     by_group: dict[tuple[str, str], list[Curve]] = defaultdict(list)
     for c in curves:
         by_group[(c.panel, c.label)].append(c)

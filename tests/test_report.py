@@ -21,6 +21,7 @@ from beta_rl.report import (
     export_curves,
     find_runs,
     iqm,
+    load_curves,
     main,
     report,
     summarize,
@@ -69,6 +70,10 @@ def _sweep(tmp_path: Path, seeds: int, envs=("pendulum",), algo="ac", name="swee
                 _job(sweep, job, curve, seed=seed, dist=dist, env=env, algo=algo)
                 job += 1
     return sweep
+
+
+def report_curves(sources):
+    return [c for src in sources for c in load_curves(src)]
 
 
 def _table(capsys, *args) -> str:
@@ -175,6 +180,19 @@ def test_several_sweeps_are_put_together(tmp_path, capsys):
     assert "| pendulum | dist=beta | 4 |" in md_dirs.read_text()
     out = _table(capsys, pend, mc, "--out", tmp_path / "cli", "--curves", tmp_path / "c.csv")
     assert "| all 2 | — | " in out and len(csv_curves(tmp_path / "c.csv")) == 16
+
+
+def test_sweeps_that_differ_in_one_override_stay_apart(tmp_path):
+    # Within each sweep every run has the same lr (so it is not in that sweep's labels); put
+    # together, the lr is what tells the two sweeps' runs apart.
+    for name, lr in (("a", 0.1), ("b", 0.3)):
+        for seed in range(2):
+            curve = -1000 + (lr * 1000) * np.ones(FRAMES.size) + seed
+            _job(tmp_path / name, seed, curve, seed=seed, lr=lr)
+    assert {c.label for c in report_curves([tmp_path / "a"])} == {"runs"}
+    _, md = report([tmp_path / "a", tmp_path / "b"], reps=100, out=tmp_path / "out")
+    rows = [r for r in md.read_text().splitlines() if r.startswith("| pendulum | algo.lr_actor=")]
+    assert len(rows) == 2 and "| 2 |" in rows[0] and "| 2 |" in rows[1]
 
 
 def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
