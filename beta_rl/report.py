@@ -766,7 +766,9 @@ def export_curves(
     rows = [["algo", "env", "dist", "seed", "frames", "value", "overrides"]]
     runs = [r for s in _sources(sweep_dir) for r in _finished_runs(s)]
     if not runs:
-        raise FileNotFoundError(f"no finished runs under {', '.join(map(str, _sources(sweep_dir)))}")
+        raise FileNotFoundError(
+            f"no finished runs under {', '.join(map(str, _sources(sweep_dir)))}"
+        )
     for run, overrides in runs:
         cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
         options = ";".join(

@@ -149,6 +149,32 @@ def test_compiled_updates_give_the_reference_parameters(dist):
     check_updates(dist, compile=True)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("dist", ["beta", "gaussian"])
+def test_the_compiled_losses_and_gradient_match_the_reference(dist):
+    # The compiled graph's own outputs (no clipping at this bound): the losses and every
+    # parameter's gradient against ACERLoss.forward + backward, over two seeds' draws.
+    loss, batch = moved_loss(dist, 9)
+    fast = ACERFastUpdate(loss, make_optim(loss), max_grad_norm=1e9, compile=True)
+    assert fast.compiled
+    params = trained(loss)
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        ref = loss(batch)
+        ref_grads = torch.autograd.grad(ref["loss_objective"] + ref["loss_critic"], params)
+        torch.manual_seed(seed)
+        flat, actor_norm, critic_norm, ours = fast._step(fast._tensors(batch))
+        for key in loss.out_keys:
+            torch.testing.assert_close(ours[key], ref[key], rtol=RTOL, atol=1e-7, msg=key)
+        sizes = [p.numel() for p in params]
+        our_grads = [g.view_as(p) for g, p in zip(flat.split(sizes), params, strict=True)]
+        assert max(relative_errors(our_grads, ref_grads)) < RTOL
+        na = len(fast.actor_params)
+        norms = [torch.linalg.vector_norm(torch.cat([g.reshape(-1) for g in part]))
+                 for part in (ref_grads[:na], ref_grads[na:])]  # fmt: skip
+        torch.testing.assert_close(torch.stack([actor_norm, critic_norm]), torch.stack(norms))
+
+
 def check_updates(dist: str, compile: bool) -> None:
     """Three updates of the fast path give the reference's diagnostics, parameters, average
     network and Adam state."""

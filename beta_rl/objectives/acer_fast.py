@@ -428,7 +428,8 @@ class ACERFastUpdate:
         time), the flat gradient clipped (actor and critics apart) and the two norms before
         clipping. Returns (clipped flat gradient, actor norm, critic norm, :meth:`_core`'s
         outputs detached)."""
-        params = {n: p.detach() for n, p in zip(self._names, self.actor_params + self.critic_params)}
+        trained = self.actor_params + self.critic_params
+        params = {n: p.detach() for n, p in zip(self._names, trained, strict=True)}
 
         def total(values: dict[str, torch.Tensor]):
             out = functional_call(self._networks, values, tensors)
