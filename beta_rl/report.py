@@ -11,9 +11,10 @@ threshold per run and as IQM; Beta against Gaussian the probability of improveme
 frames to the threshold, each with its interval, and over several tasks the aggregate; the
 figure's learning curves carry IQM (or mean) bands above the performance profiles.
 
-``beta-rl-report --tuning SWEEP_DIR [--write-tuned conf/tuned]`` prints the table of a tuning
-sweep (``+experiment=fig4_1_tune``) and, with ``--write-tuned``, writes each winner's settings as
-the per-(algo, env, dist) defaults of the ``tuned`` config group.
+``beta-rl-report --tuning SWEEP_DIR|CURVES.csv ... [--write-tuned conf/tuned]`` prints the table
+of a tuning sweep (``+experiment=fig4_1_tune``; its directories and curves CSVs put together) and,
+with ``--write-tuned``, writes each winner's settings as the per-(algo, env, dist) defaults of the
+``tuned`` config group.
 
 ``beta-rl-report --rollouts OUT.png RUN_DIR...`` draws, for each run of the off-road
 task, deterministic episodes of its last checkpoint's policy on the same procedural maps (one row
@@ -651,7 +652,8 @@ def report(
 
     Args:
         sweep_dir: a sweep directory or a curves CSV written by ``--curves``, or several of
-            them (their runs are put together, e.g. one sweep per task).
+            them (their runs are put together, e.g. one sweep per task; one without a finished
+            run is left out, with a line on stderr).
         metric: the curve (a sweep's; a CSV holds one).
         panel: ``env`` or an override key (e.g. ``replay_ratio``).
         threshold: the return to reach (default: the preset's, see :func:`summarize`).
@@ -664,7 +666,17 @@ def report(
 
     sources = _sources(sweep_dir)
     source = sources[0]
-    curves = [c for s in sources for c in load_curves(s, metric, panel)]
+    curves = []
+    for s in sources:
+        try:
+            curves += load_curves(s, metric, panel)
+        except FileNotFoundError:
+            if len(sources) == 1:
+                raise
+            # One of several (e.g. a sweep still on its first jobs): report the others.
+            print(f"beta-rl-report: no finished runs under {s}; left out", file=sys.stderr)
+    if not curves:
+        raise FileNotFoundError(f"no finished runs under {', '.join(map(str, sources))}")
     if len(sources) > 1:  # one labelling over all sources: what tells their runs apart
         curves = _labelled(curves, [(c.panel, c.overrides) for c in curves], panel)
     by_group: dict[tuple[str, str], list[Curve]] = defaultdict(list)
@@ -712,7 +724,8 @@ def report(
         ax.set_ylabel(metric)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-        prof.set_title(f"{name}: performance profile of the final returns (95% CI)", fontsize=9)
+        ci_note = " (95% CI from 4 runs)" if any(g.n >= MIN_RUNS_IQM for g in mine) else ""
+        prof.set_title(f"{name}: performance profile of the final returns{ci_note}", fontsize=9)
         prof.set_xlabel(f"τ (final return: mean of the last {LAST} evaluations)")
         prof.set_ylabel("fraction of runs with final return > τ")
         prof.set_ylim(-0.02, 1.02)
@@ -757,35 +770,68 @@ def export_curves(
     sweep_dir: str | Path | Sequence[str | Path], out: str | Path, metric: str = "eval/return"
 ) -> Path:
     """Write the ``metric`` curve of every finished run under ``sweep_dir`` (one sweep
-    directory, or several) to one compact CSV
+    directory, or several; a curves CSV among them adds its rows, so that runs of later
+    sessions join a committed CSV) to one compact CSV
     (``algo,env,dist,seed,frames,value,overrides``; a Gaussian's σ options in ``dist``, e.g.
     ``gaussian[sigma=tanh]``; the run's overrides as a JSON list, so that ``beta-rl-report
     OUT.csv`` groups the runs as the sweep did), small enough to commit beside the figures it
     makes. Values keep ``metrics.csv``'s 6 significant digits: the report of the CSV is the
-    report of the sweep."""
-    rows = [["algo", "env", "dist", "seed", "frames", "value", "overrides"]]
-    runs = [r for s in _sources(sweep_dir) for r in _finished_runs(s)]
-    if not runs:
+    report of the sweep.
+
+    Raises:
+        FileNotFoundError: no finished run in any source.
+        KeyError: one run (its seed and overrides) in two sources.
+    """
+    header = ["algo", "env", "dist", "seed", "frames", "value", "overrides"]
+    rows: list[list] = []
+    seen: dict[tuple, Path] = {}
+
+    def add(source: Path, run: tuple, points: list[list]) -> None:
+        if run in seen and seen[run] != source:
+            raise KeyError(f"{source}: the run {run[:4]} {sorted(run[4])} is also in {seen[run]}")
+        seen[run] = source
+        rows.extend(points)
+
+    for source in _sources(sweep_dir):
+        if source.suffix == ".csv" and source.is_file():
+            with open(source, newline="") as f:
+                reader = csv.DictReader(f)
+                if reader.fieldnames != header:
+                    raise KeyError(f"{source}: columns {reader.fieldnames}; allowed: {header}")
+                for row in reader:
+                    run = (*(row[k] for k in header[:4]), frozenset(json.loads(row["overrides"])))
+                    add(source, run, [[row[k] for k in header]])
+            continue
+        for run, overrides in _finished_runs(source):
+            cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
+            options = ";".join(
+                f"{k}={cfg.dist[k]}"
+                for k in ("clip", "sigma", "sigma_init")
+                if cfg.dist.get(k) is not None
+            )
+            dist = f"{cfg.dist.name}[{options}]" if options else cfg.dist.name
+            listed = [f"{k}={v}" for k, v in overrides.items()]
+            ov = json.dumps(listed)
+            key = (cfg.algo.name, cfg.env.name, dist, str(cfg.seed), frozenset(listed))
+            add(
+                source,
+                key,
+                [
+                    [cfg.algo.name, cfg.env.name, dist, cfg.seed, int(frames), f"{value:.6g}", ov]
+                    for frames, value in read_metrics(run)[metric]
+                ],
+            )
+    if not rows:
         raise FileNotFoundError(
             f"no finished runs under {', '.join(map(str, _sources(sweep_dir)))}"
         )
-    for run, overrides in runs:
-        cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
-        options = ";".join(
-            f"{k}={cfg.dist[k]}"
-            for k in ("clip", "sigma", "sigma_init")
-            if cfg.dist.get(k) is not None
-        )
-        dist = f"{cfg.dist.name}[{options}]" if options else cfg.dist.name
-        ov = json.dumps([f"{k}={v}" for k, v in overrides.items()])
-        for frames, value in read_metrics(run)[metric]:
-            rows.append(
-                [cfg.algo.name, cfg.env.name, dist, cfg.seed, int(frames), f"{value:.6g}", ov]
-            )
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    with open(out, "w", newline="") as f:
-        csv.writer(f, lineterminator="\n").writerows(rows)
-    return Path(out)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(out.name + ".partial")  # OUT may be one of the sources
+    with open(partial, "w", newline="") as f:
+        csv.writer(f, lineterminator="\n").writerows([header, *rows])
+    partial.replace(out)
+    return out
 
 
 def frames_to(run_dir: str | Path, threshold: float, metric: str = "eval/return") -> int | None:
@@ -796,12 +842,62 @@ def frames_to(run_dir: str | Path, threshold: float, metric: str = "eval/return"
     return None
 
 
-def tuning(sweep_dir: str | Path, write: str | Path | None = None) -> str:
+def _tuning_runs(source: Path) -> list[tuple[tuple, int, float]]:
+    """``((algo, env, dist, settings), seed, score)`` of every finished run of a tuning sweep
+    directory, or of a curves CSV written from one (``--curves``): ``settings`` are the run's
+    :data:`TUNED_KEYS` values, ``score`` its :func:`final_return` (−inf for a failed run)."""
+    runs = []
+    if source.suffix == ".csv":
+        curves: dict[tuple, list[tuple[int, float]]] = defaultdict(list)
+        with open(source, newline="") as f:
+            for row in csv.DictReader(f):
+                if not row.get("overrides"):
+                    raise KeyError(f"{source}: no overrides column; write it again with --curves")
+                key = (row["seed"], row["overrides"])
+                curves[key].append((int(row["frames"]), float(row["value"])))
+        for (seed, overrides), points in curves.items():
+            cfg = _composed(tuple(o for o in json.loads(overrides) if not o.startswith("seed=")))
+            values = [v for _, v in sorted(points)[-LAST:]]
+            runs.append((_tuning_key(cfg), int(seed), float(np.mean(values))))
+        return runs
+    for config_file in sorted(source.glob("**/.hydra/config.yaml")):
+        run = config_file.parent.parent
+        failed = (run / "FAILED").exists()  # diverged or crashed: the setting cannot win
+        if not failed and not (run / "learning_curve.png").exists():
+            print(f"beta-rl-report: skipping unfinished run {run}", file=sys.stderr)
+            continue
+        cfg = OmegaConf.load(config_file)
+        score = float("-inf") if failed else final_return(run)
+        runs.append((_tuning_key(cfg), int(cfg.seed), score))
+    return runs
+
+
+def _tuning_key(cfg) -> tuple:
+    settings = tuple(
+        (k, OmegaConf.select(cfg, k)) for k in TUNED_KEYS if OmegaConf.select(cfg, k) is not None
+    )
+    return (cfg.algo.name, cfg.env.name, cfg.dist.name, settings)
+
+
+@cache
+def _composed(overrides: tuple[str, ...]):
+    """The config a run with these command-line overrides composes to (without ``hydra``)."""
+    from hydra import compose, initialize_config_module
+
+    with initialize_config_module("beta_rl.conf", version_base=None):
+        return compose("config", overrides=list(overrides))
+
+
+def tuning(sources: str | Path | Sequence[str | Path], write: str | Path | None = None) -> str:
     """The table of a tuning sweep and its winners.
 
-    Every finished run is grouped by (env, dist, the :data:`TUNED_KEYS` it sets); a group's score
-    is the mean over its seeds of :func:`final_return`, −inf if a run failed (diverged: a NaN
-    stopped it, see ``<run>/FAILED``). Per (env, dist) the group with the
+    ``sources`` are the sweep's directories and curves CSVs written from them (``--curves``),
+    put together: e.g. the committed CSV of the first selection seeds and a sweep that adds
+    seeds. Every finished run is grouped by (env, dist, the :data:`TUNED_KEYS` it sets); a
+    group's score is the mean over its seeds of :func:`final_return`, −inf if a run failed
+    (diverged: a NaN stopped it, see ``<run>/FAILED``). A group that lacks a seed another group
+    of its (env, dist) has (a run that failed before a CSV was written, or did not finish) is
+    listed with its seeds but cannot win. Per (env, dist) the complete group with the
     highest score wins; with ``write``, those of its settings that differ from the config
     groups' own values go to ``write/<algo>_<env>_<dist>.yaml``, the ``tuned`` config group that
     ``conf/config.yaml`` reads for that combination (a winner equal to the groups' values gets no
@@ -809,28 +905,31 @@ def tuning(sweep_dir: str | Path, write: str | Path | None = None) -> str:
 
     Returns:
         The markdown table (winners in bold), one row per group.
+
+    Raises:
+        FileNotFoundError: no finished run in any source.
+        KeyError: a run (seed and settings) in two sources, or a CSV without overrides.
     """
+    paths = _sources(sources)
     groups: dict[tuple, list[tuple[int, float]]] = defaultdict(list)
-    for config_file in sorted(Path(sweep_dir).glob("**/.hydra/config.yaml")):
-        run = config_file.parent.parent
-        failed = (run / "FAILED").exists()  # diverged or crashed: the setting cannot win
-        if not failed and not (run / "learning_curve.png").exists():
-            print(f"beta-rl-report: skipping unfinished run {run}", file=sys.stderr)
-            continue
-        cfg = OmegaConf.load(config_file)
-        settings = tuple(
-            (k, OmegaConf.select(cfg, k))
-            for k in TUNED_KEYS
-            if OmegaConf.select(cfg, k) is not None
-        )
-        key = (cfg.algo.name, cfg.env.name, cfg.dist.name, settings)
-        groups[key].append((int(cfg.seed), float("-inf") if failed else final_return(run)))
+    for source in paths:
+        for key, seed, value in _tuning_runs(source):
+            if seed in (s for s, _ in groups[key]):
+                raise KeyError(f"{source}: seed {seed} of {_settings(key)} is in two sources")
+            groups[key].append((seed, value))
+    groups = defaultdict(list, {k: v for k, v in groups.items() if v})
+    sweep_dir = ", ".join(map(str, paths))
     if not groups:
         raise FileNotFoundError(f"no finished runs under {sweep_dir}")
     score = {k: float(np.mean([v for _, v in runs])) for k, runs in groups.items()}
+    seeds_of: dict[tuple, set[int]] = defaultdict(set)
+    for key, runs in groups.items():
+        seeds_of[key[:3]] |= {s for s, _ in runs}
     best: dict[tuple, tuple] = {}
     for key in groups:
         head = key[:3]
+        if {s for s, _ in groups[key]} != seeds_of[head]:
+            continue  # incomplete: cannot win
         if head not in best or score[key] > score[best[head]]:
             best[head] = key
     lines = [
@@ -839,8 +938,8 @@ def tuning(sweep_dir: str | Path, write: str | Path | None = None) -> str:
     ]
     for key in sorted(groups, key=lambda k: (k[:3], -score[k])):
         runs = sorted(groups[key])
-        mark = "**" if best[key[:3]] == key else ""
-        settings = " ".join(f"{k.split('.')[-1]}={v}" for k, v in key[3])
+        mark = "**" if best.get(key[:3]) == key else ""
+        settings = _settings(key)
         per_seed = ", ".join(f"{v:.1f}" for _, v in runs)
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {mark}{settings}{mark} | "
@@ -860,16 +959,24 @@ def tuning(sweep_dir: str | Path, write: str | Path | None = None) -> str:
                 target.unlink(missing_ok=True)
                 continue
             seeds = ",".join(str(s) for s, _ in sorted(groups[key]))
-            sweep = Path(sweep_dir).resolve()
+            named = " + ".join(
+                p.name if p.suffix == ".csv" else f"{p.resolve().parent.name}/{p.resolve().name}"
+                for p in paths
+            )
             n = len([k for k in groups if k[:3] == (algo, env, dist)])
             text = (
-                f"# @package _global_\n# Chosen by `beta-rl-report --tuning` from the sweep "
-                f"{sweep.parent.name}/{sweep.name}:\n# the best mean final return "
+                f"# @package _global_\n# Chosen by `beta-rl-report --tuning` from "
+                f"{named}:\n# the best mean final return "
                 f"({score[key]:.1f}) over seeds {seeds} among {n} settings.\n"
                 "# Command-line overrides still win.\n"
             )
             target.write_text(text + OmegaConf.to_yaml(OmegaConf.create(body)))
     return "\n".join(lines) + "\n"
+
+
+def _settings(key: tuple) -> str:
+    """A tuning group's settings as ``lr_actor=0.1 lr_critic=1.0 ...``."""
+    return " ".join(f"{k.split('.')[-1]}={v}" for k, v in key[3])
 
 
 def _untuned_config(algo: str, env: str, dist: str):
@@ -939,8 +1046,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "sweep_dir",
         type=Path,
         nargs="+",
-        help="sweeps or curves CSVs written by --curves, put together (--tuning: one sweep;"
-        " --rollouts: run directories)",
+        help="sweeps or curves CSVs written by --curves, put together (--rollouts: run"
+        " directories)",
     )
     parser.add_argument("--metric", default="eval/return")
     parser.add_argument("--panel", default="env", help="env, or an override key (replay_ratio)")
@@ -970,22 +1077,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.reps < 1:
         parser.error(f"--reps {args.reps}: allowed: a positive number of replications")
-    if args.tuning and len(args.sweep_dir) != 1:
-        parser.error("--tuning: give one sweep directory")
     if args.curves:
-        csvs = [s for s in args.sweep_dir if s.suffix == ".csv"]
-        if csvs:
-            parser.error(f"--curves: {csvs[0]} is a curves CSV; give sweep directories")
         try:
             print(f"wrote {export_curves(args.sweep_dir, args.curves, args.metric)}")
-        except FileNotFoundError as err:
-            print(f"beta-rl-report: error: {err}", file=sys.stderr)
+        except (FileNotFoundError, KeyError) as err:
+            print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
             sys.exit(2)
     if args.tuning:
         try:
-            print(tuning(args.sweep_dir[0], args.write_tuned), end="")
-        except FileNotFoundError as err:
-            print(f"beta-rl-report: error: {err}", file=sys.stderr)
+            print(tuning(args.sweep_dir, args.write_tuned), end="")
+        except (FileNotFoundError, KeyError) as err:
+            print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
             sys.exit(2)
         return
     if args.rollouts:

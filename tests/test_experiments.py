@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
+from collections import defaultdict
 from pathlib import Path
 
 import beta_rl.conf as conf
+import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
@@ -117,30 +119,46 @@ def test_tuned_defaults_follow_the_algo_env_dist_choice_and_yield_to_overrides()
 
 
 def test_tuning_table_picks_the_best_mean_final_return(main, tmp_path):
-    sweep = tmp_path / "sweep"
-    result = main(
-        "-m",
-        "algo.lr_actor=0.1,0.000001",
-        "seed=100",
-        "total_frames=640",
-        "logger=csv",
-        "algo.num_envs=32",
-        "eval.episodes=2",
-        "eval.interval_frames=160",
-        f"hydra.sweep.dir={sweep}",
-        cwd=tmp_path,
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
-    from beta_rl.report import final_return, tuning
+    def sweep(name, seed):
+        result = main(
+            "-m",
+            "algo.lr_actor=0.1,0.000001",
+            f"seed={seed}",
+            "total_frames=640",
+            "logger=csv",
+            "algo.num_envs=32",
+            "eval.episodes=2",
+            "eval.interval_frames=160",
+            f"hydra.sweep.dir={tmp_path / name}",
+            cwd=tmp_path,
+        )
+        assert result.returncode == 0, result.stderr[-3000:]
+        return tmp_path / name
 
-    runs = {
-        OmegaConf.load(p / ".hydra" / "config.yaml").algo.lr_actor: final_return(p)
-        for p in sweep.iterdir()
-        if p.is_dir()
-    }
-    table = tuning(sweep, write=tmp_path / "tuned")
-    winner = max(runs, key=runs.get)
+    first, more = sweep("first", 100), sweep("more", 101)
+    from beta_rl.report import export_curves, final_return, tuning
+
+    runs = defaultdict(list)
+    for p in [*first.iterdir(), *more.iterdir()]:
+        if p.is_dir():
+            runs[OmegaConf.load(p / ".hydra" / "config.yaml").algo.lr_actor].append(final_return(p))
+    table = tuning([first, more], write=tmp_path / "tuned")
+    winner = max(runs, key=lambda lr: np.mean(runs[lr]))
+    loser = min(runs, key=lambda lr: np.mean(runs[lr]))
     assert f"| ac | pendulum | beta | **lr_actor={winner} lr_critic=" in table
     assert table.count("**") == 4  # one winner: its settings and its score in bold
+    assert table.count("| 100,101 |") == 2
     written = OmegaConf.load(tmp_path / "tuned" / "ac_pendulum_beta.yaml")
     assert written.algo.lr_actor == winner
+    # The committed record of a sweep (its curves CSV) stands for it: seeds can be added later.
+    csv = export_curves(first, tmp_path / "first.csv")
+    assert tuning([csv, more]) == tuning([first, more])
+    with pytest.raises(KeyError, match=r"seed 100 of lr_actor=\S+ lr_critic=1.0 is in two"):
+        tuning([first, csv])
+    # A setting that lacks a seed the others have (a run that did not finish) cannot win.
+    for p in more.iterdir():
+        if p.is_dir() and OmegaConf.load(p / ".hydra" / "config.yaml").algo.lr_actor == winner:
+            (p / "learning_curve.png").unlink()
+    table = tuning([csv, more])
+    assert f"| **lr_actor={loser} lr_critic=1.0** | 100,101 |" in table
+    assert f"| lr_actor={winner} lr_critic=1.0 | 100 |" in table

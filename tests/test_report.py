@@ -180,6 +180,18 @@ def test_several_sweeps_are_put_together(tmp_path, capsys):
     assert "| pendulum | dist=beta | 4 |" in md_dirs.read_text()
     out = _table(capsys, pend, mc, "--out", tmp_path / "cli", "--curves", tmp_path / "c.csv")
     assert "| all 2 | — | " in out and len(csv_curves(tmp_path / "c.csv")) == 16
+    # A committed CSV takes the runs of a later sweep: the same file as both sweeps' at once.
+    grown = export_curves([export_curves(pend, tmp_path / "grown.csv"), mc], tmp_path / "grown.csv")
+    assert grown.read_bytes() == csv.read_bytes()
+    with pytest.raises(KeyError, match="is also in"):
+        export_curves([grown, mc], tmp_path / "twice.csv")
+    # A sweep with no finished run yet is left out, with a line; all of them empty is an error.
+    (tmp_path / "empty").mkdir()
+    _, md_more = report([pend, mc, tmp_path / "empty"], reps=100, out=tmp_path / "more")
+    assert md_more.read_text() == md_dirs.read_text()
+    assert f"no finished runs under {tmp_path / 'empty'}; left out" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="no finished runs under"):
+        report([tmp_path / "empty", tmp_path / "empty"], reps=100, out=tmp_path / "none")
 
 
 def test_sweeps_that_differ_in_one_override_stay_apart(tmp_path):
