@@ -677,6 +677,10 @@ def report(
             print(f"beta-rl-report: no finished runs under {s}; left out", file=sys.stderr)
     if not curves:
         raise FileNotFoundError(f"no finished runs under {', '.join(map(str, sources))}")
+    runs = [(c.algo, c.env, c.dist, c.seed, frozenset(c.overrides.items())) for c in curves]
+    if len(set(runs)) < len(runs):
+        twice = next(r for r in runs if runs.count(r) > 1)
+        raise KeyError(f"the run {twice[:4]} {sorted(twice[4])} is in two of {sources}")
     if len(sources) > 1:  # one labelling over all sources: what tells their runs apart
         curves = _labelled(curves, [(c.panel, c.overrides) for c in curves], panel)
     by_group: dict[tuple[str, str], list[Curve]] = defaultdict(list)
@@ -1077,26 +1081,30 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.reps < 1:
         parser.error(f"--reps {args.reps}: allowed: a positive number of replications")
-    if args.curves:
-        try:
-            print(f"wrote {export_curves(args.sweep_dir, args.curves, args.metric)}")
-        except (FileNotFoundError, KeyError) as err:
-            print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
-            sys.exit(2)
+
+    def curves() -> None:
+        """``--curves``, after the table has read the sources: OUT may be one of them."""
+        if args.curves:
+            try:
+                print(f"wrote {export_curves(args.sweep_dir, args.curves, args.metric)}")
+            except (FileNotFoundError, KeyError) as err:
+                print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
+                sys.exit(2)
+
     if args.tuning:
         try:
             print(tuning(args.sweep_dir, args.write_tuned), end="")
         except (FileNotFoundError, KeyError) as err:
             print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
             sys.exit(2)
-        return
+        return curves()
     if args.rollouts:
         try:
             print(f"wrote {atv_rollouts(args.sweep_dir, args.rollouts, args.episodes)}")
         except (FileNotFoundError, KeyError) as err:
-            print(f"beta-rl-report: error: {err}", file=sys.stderr)
+            print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
             sys.exit(2)
-        return
+        return curves()
     try:
         png, md = report(
             args.sweep_dir,
@@ -1112,6 +1120,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         sys.exit(2)
     print(md.read_text(), end="")
     print(f"wrote {png} and {md}")
+    curves()
 
 
 if __name__ == "__main__":

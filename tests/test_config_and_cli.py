@@ -47,6 +47,7 @@ def test_defaults_are_the_papers_settings():
         ("algo.lr_actor=-0.1", "algo.lr_actor=-0.1: must be > 0.0"),
         ("algo.gamma=1.5", "algo.gamma=1.5: must be > 0.0 and <= 1.0"),
         ("algo.max_grad_norm=0", "algo.max_grad_norm=0: must be > 0.0"),
+        ("algo.normalize_advantage=1", "algo.normalize_advantage=1: must be true or false"),
         ("eval.episodes=0", "eval.episodes=0: must be an integer >= 1"),
         ("logger.backend=mlflow", "logger.backend=mlflow; allowed: wandb, csv, tensorboard, none"),
     ],

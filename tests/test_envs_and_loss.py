@@ -91,6 +91,32 @@ def test_advantage_is_the_one_step_td_error(terminated):
     assert out["loss_critic"].item() == pytest.approx(expected_critic.item(), rel=1e-4)
 
 
+def test_normalized_advantage_divides_by_the_running_rms_and_leaves_the_critic():
+    actor, critic, batch = _setup()
+    plain = ActorCriticLoss(actor, critic)
+    norm = ActorCriticLoss(actor, critic, normalize_advantage=True)
+    ms = None  # float64 reference of the running mean of δ²
+    for scale in (1.0, 30.0, 0.01):  # rewards of very different scales, one update each
+        b = batch.clone()
+        b["next", "reward"] = b["next", "reward"] * scale
+        ref, out = plain(b.clone()), norm(b.clone())
+        with torch.no_grad():
+            delta = b["next", "reward"] + 0.995 * critic(b["next"].clone())["state_value"]
+            delta = (delta - critic(b.clone())["state_value"]).double()
+        m = delta.pow(2).mean()
+        ms = m if ms is None else 0.99 * ms + 0.01 * m
+        assert norm.advantage_ms.item() == pytest.approx(ms.item(), rel=1e-5)
+        # log π·δ is linear in δ, the entropy term does not read it, the critic loss neither.
+        expected = ref["loss_objective"].double() / (ms.sqrt() + 1e-8)
+        assert out["loss_objective"].item() == pytest.approx(expected.item(), rel=1e-4)
+        assert out["loss_critic"].item() == pytest.approx(ref["loss_critic"].item(), rel=1e-6)
+        assert out["advantage_abs"].item() == pytest.approx(ref["advantage_abs"].item())
+    # The running scale is state: it goes into the checkpointed state_dict and comes back.
+    again = ActorCriticLoss(actor, critic, normalize_advantage=True)
+    again.load_state_dict(norm.state_dict())
+    assert again.advantage_ms.item() == norm.advantage_ms.item()
+
+
 def test_gradients_reach_only_their_own_networks():
     actor, critic, batch = _setup("gaussian")
     loss = ActorCriticLoss(actor, critic)

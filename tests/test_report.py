@@ -185,6 +185,14 @@ def test_several_sweeps_are_put_together(tmp_path, capsys):
     assert grown.read_bytes() == csv.read_bytes()
     with pytest.raises(KeyError, match="is also in"):
         export_curves([grown, mc], tmp_path / "twice.csv")
+    with pytest.raises(KeyError, match="is in two of"):
+        report([grown, mc], reps=100, out=tmp_path / "twice")
+    # The command: the table reads the sources before --curves rewrites one of them.
+    export_curves(pend, tmp_path / "cmd.csv")
+    cmd = tmp_path / "cmd.csv"
+    main([str(cmd), str(mc), "--reps", "100", "--out", str(tmp_path / "cmd"), "--curves", str(cmd)])
+    assert (tmp_path / "cmd" / "report.md").read_text() == md_dirs.read_text()
+    assert cmd.read_bytes() == csv.read_bytes()
     # A sweep with no finished run yet is left out, with a line; all of them empty is an error.
     (tmp_path / "empty").mkdir()
     _, md_more = report([pend, mc, tmp_path / "empty"], reps=100, out=tmp_path / "more")
@@ -220,7 +228,7 @@ def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
     assert len(mc) == 2 and all("| 10 | 200,000 |" in r and "| 80 |" in r for r in mc)
     # The README's claims table, C1 and C2 (point estimates; the intervals need --reps 2000).
     assert "| mountaincar | — | 0.80 [" in out and "| 6.83 [" in out.split("| mountaincar | — |")[1]
-    assert "| pendulum | — | 0.43 [" in out and "| 1.05 [" in out.split("| pendulum | — |")[1]
+    assert "| pendulum | — | 0.10 [" in out and "| 0.91 [" in out.split("| pendulum | — |")[1]
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):

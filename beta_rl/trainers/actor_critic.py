@@ -76,6 +76,7 @@ class ActorCritic(Algorithm):
         checks.number(cfg, "algo.lr_actor", 0.0)
         checks.number(cfg, "algo.lr_critic", 0.0)
         checks.number(cfg, "algo.max_grad_norm", 0.0)
+        checks.boolean(cfg, "algo.normalize_advantage")
         checks.integer(cfg, "algo.rbf.components", 1)
         checks.integer(cfg, "algo.rbf.samples", 2)
         bandwidths = checks.get(cfg, "algo.rbf.bandwidths")
@@ -98,6 +99,7 @@ class ActorCritic(Algorithm):
             critic,
             gamma=float(algo.gamma),
             entropy_coeff=float(algo.entropy_coeff),
+            normalize_advantage=bool(algo.normalize_advantage),
         )
         # Plain SGD, as in the classical linear actor-critic: a step on V(s) is proportional to
         # the TD error, so the semi-gradient TD(0) critic settles on values of any scale, and the

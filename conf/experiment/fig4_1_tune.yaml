@@ -1,12 +1,21 @@
 # @package _global_
 # The tuning protocol behind Figure 4.1 (thesis §4.1): one grid, budget and selection rule for the
-# Beta policy and its Gaussian baseline (clipping approach 1), per task. Selection seeds 100–102,
-# apart from the reported seeds 0–9 (+experiment=fig4_1). Rule: the highest mean over the three
-# seeds of the final return (the mean of the last 3 evaluations). The Gaussian gets its σ choices
-# of §4 on top (σ² by softplus, or σ in [1e-4, h] by tanh) and two initial σ (0.5·h, 0.8·h):
-# 4 times Beta's grid. The winners are the conf/tuned/ac_<env>_<dist>.yaml defaults.
-#   beta-rl -m hydra/launcher=joblib +experiment=fig4_1_tune        # 300 jobs
-#   beta-rl-report --tuning runs/sweeps/fig4_1_tune_full/<time>      # the grid's table and winners
+# Beta policy and its Gaussian baseline (clipping approach 1), per task, in two stages.
+# Stage 1 (this preset): every setting on selection seeds 100–102. Stage 2: the 3 best settings
+# of each (task, dist) on seeds 103–107 too. Rule: the highest mean over the selection seeds of
+# the final return (the mean of the last 3 evaluations); a setting without stage 2's seeds cannot
+# win. All selection seeds are apart from the reported seeds 0–9 (+experiment=fig4_1). (Stage 2
+# was added, for both tasks and both distributions, after stage 1 alone had picked a Beta rate
+# that never reached MountainCar's goal on 2 of the 10 reported seeds; docs/results/fig4_1.md.)
+# The Gaussian gets its σ choices of §4 on top (σ² by softplus, or σ in [1e-4, h] by tanh) and
+# two initial σ (0.5·h, 0.8·h): 4 times Beta's grid. The winners are the
+# conf/tuned/ac_<env>_<dist>.yaml defaults.
+#   beta-rl -m hydra/launcher=joblib +experiment=fig4_1_tune        # stage 1: 300 jobs
+#   beta-rl -m hydra/launcher=joblib +experiment=fig4_1_tune env=E +fig4_1_variant=V \
+#       algo.lr_actor=A algo.lr_critic=C seed=103,104,105,106,107    # stage 2: per finalist
+#   beta-rl-report --tuning STAGE1_SWEEP STAGE2_SWEEP... --write-tuned conf/tuned
+# The committed curves (docs/results/fig4_1_tune_curves.csv, both stages) stand for the sweeps:
+#   beta-rl-report --tuning docs/results/fig4_1_tune_curves.csv --write-tuned conf/tuned
 defaults:
   - override /algo: ac
   - override /logger: csv
