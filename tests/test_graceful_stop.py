@@ -235,6 +235,9 @@ def test_a_second_ctrl_c_stops_at_once(tmp_path):
 
 def test_graceful_stop_records_the_signal_and_restores_the_handlers():
     before = signal.getsignal(signal.SIGTERM)
+    # The handler found at the start (a job started in the background by a shell inherits
+    # SIGINT ignored, not Python's default_int_handler).
+    before_int = signal.getsignal(signal.SIGINT)
     with GracefulStop() as stop:
         assert not stop.requested
         os.kill(os.getpid(), signal.SIGTERM)
@@ -254,7 +257,7 @@ def test_graceful_stop_records_the_signal_and_restores_the_handlers():
         with pytest.raises(KeyboardInterrupt):  # the second Ctrl-C
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before_int
 
 
 def test_graceful_stop_hands_a_cluster_signal_over_after_the_checkpoint():
