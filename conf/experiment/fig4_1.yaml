@@ -2,7 +2,7 @@
 # Figure 4.1 (thesis §4.1): the simple actor-critic (400 RBF features, 1-step TD) with the Beta and
 # the Gaussian policy (clipping approach 1) on MountainCarContinuous and Pendulum, each with the
 # settings its tuning protocol chose (+experiment=fig4_1_tune; conf/tuned/); 2 tasks × 2 dists ×
-# 10 seeds (0–9, apart from the selection seeds 100–102).
+# 10 seeds (0–9, apart from the selection seeds 100–107).
 #   beta-rl -m hydra/launcher=joblib +experiment=fig4_1                     # the full grid (40 jobs)
 #   beta-rl -m +experiment=fig4_1 experiment.scale=quick                    # a smoke test (minutes)
 #   beta-rl-report runs/sweeps/fig4_1_full/<time> --threshold -400          # Pendulum's target
