@@ -231,6 +231,15 @@ def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
     assert "| pendulum | — | 0.10 [" in out and "| 0.91 [" in out.split("| pendulum | — |")[1]
 
 
+def test_the_committed_trpo_reruns_give_the_claims_row(tmp_path, capsys):
+    committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_2_trpo_curves.csv"
+    out = _table(capsys, committed, "--out", tmp_path)
+    rows = [r for r in out.splitlines() if r.startswith("| inverted_pendulum | dist=")]
+    assert len(rows) == 2 and all("| 10 | 1,004,800 |" in r and "| 500 |" in r for r in rows)
+    # The README's claims table, C3 (point estimates).
+    assert "| inverted_pendulum | — | 0.55 [" in out and "| 1.00 [" in out
+
+
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
     sweep = _sweep(tmp_path, seeds=3, envs=("humanoid",), algo="trpo")
     out = _table(capsys, sweep)
