@@ -1082,31 +1082,27 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.reps < 1:
         parser.error(f"--reps {args.reps}: allowed: a positive number of replications")
 
+    def run(action):
+        """The action's result, or its one-line error and exit code 2."""
+        try:
+            return action()
+        except (FileNotFoundError, KeyError) as err:
+            print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
+            sys.exit(2)
+
     def curves() -> None:
         """``--curves``, after the table has read the sources: OUT may be one of them."""
         if args.curves:
-            try:
-                print(f"wrote {export_curves(args.sweep_dir, args.curves, args.metric)}")
-            except (FileNotFoundError, KeyError) as err:
-                print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
-                sys.exit(2)
+            print(f"wrote {run(lambda: export_curves(args.sweep_dir, args.curves, args.metric))}")
 
     if args.tuning:
-        try:
-            print(tuning(args.sweep_dir, args.write_tuned), end="")
-        except (FileNotFoundError, KeyError) as err:
-            print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
-            sys.exit(2)
+        print(run(lambda: tuning(args.sweep_dir, args.write_tuned)), end="")
         return curves()
     if args.rollouts:
-        try:
-            print(f"wrote {atv_rollouts(args.sweep_dir, args.rollouts, args.episodes)}")
-        except (FileNotFoundError, KeyError) as err:
-            print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
-            sys.exit(2)
+        print(f"wrote {run(lambda: atv_rollouts(args.sweep_dir, args.rollouts, args.episodes))}")
         return curves()
-    try:
-        png, md = report(
+    png, md = run(
+        lambda: report(
             args.sweep_dir,
             args.metric,
             args.panel,
@@ -1115,9 +1111,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             args.reps,
             args.out,
         )
-    except (FileNotFoundError, KeyError) as err:
-        print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
-        sys.exit(2)
+    )
     print(md.read_text(), end="")
     print(f"wrote {png} and {md}")
     curves()
