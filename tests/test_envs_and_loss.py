@@ -115,6 +115,7 @@ def test_normalized_advantage_divides_by_the_running_rms_and_leaves_the_critic()
     again = ActorCriticLoss(actor, critic, normalize_advantage=True)
     again.load_state_dict(norm.state_dict())
     assert again.advantage_ms.item() == norm.advantage_ms.item()
+    assert "advantage_ms" not in plain.state_dict()  # checkpoints of plain runs as before
 
 
 def test_gradients_reach_only_their_own_networks():

@@ -59,7 +59,8 @@ class ActorCriticLoss(A2CLoss):
         )
         self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         self.normalize_advantage = normalize_advantage
-        self.register_buffer("advantage_ms", torch.zeros(()))  # running mean of δ²; 0: none yet
+        if normalize_advantage:  # only then: a plain loss's state_dict (checkpoints) is as before
+            self.register_buffer("advantage_ms", torch.zeros(()))  # running mean of δ²; 0: none
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = tensordict.clone(False)
