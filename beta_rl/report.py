@@ -918,10 +918,9 @@ def tuning(sources: str | Path | Sequence[str | Path], write: str | Path | None 
     groups: dict[tuple, list[tuple[int, float]]] = defaultdict(list)
     for source in paths:
         for key, seed, value in _tuning_runs(source):
-            if seed in (s for s, _ in groups[key]):
+            if seed in (s for s, _ in groups.get(key, ())):
                 raise KeyError(f"{source}: seed {seed} of {_settings(key)} is in two sources")
             groups[key].append((seed, value))
-    groups = defaultdict(list, {k: v for k, v in groups.items() if v})
     sweep_dir = ", ".join(map(str, paths))
     if not groups:
         raise FileNotFoundError(f"no finished runs under {sweep_dir}")
