@@ -754,7 +754,13 @@ def _profile(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
 
 
 #: The config keys a tuning sweep (``+experiment=fig4_1_tune``) varies, besides the seed.
-TUNED_KEYS = ("algo.lr_actor", "algo.lr_critic", "dist.sigma", "dist.sigma_init")
+TUNED_KEYS = (
+    "algo.lr_actor",
+    "algo.lr_critic",
+    "algo.normalize_advantage",
+    "dist.sigma",
+    "dist.sigma_init",
+)
 
 
 def final_return(run_dir: str | Path, metric: str = "eval/return", last: int = LAST) -> float:

@@ -10,8 +10,8 @@ defaults:
   # (algo_env/trpo_<env>.yaml), ACER's Gaussian σ (algo_dist/acer_<dist>.yaml).
   - optional algo_env: ${algo}_${env}
   - optional algo_dist: ${algo}_${dist}
-  # Per-(algo, env, dist) settings chosen by a tuning protocol (conf/tuned/README.md), if any;
-  # command-line overrides still win.
+  # Per-(algo, env, dist) settings chosen by a tuning protocol, if any (conf/tuned/, written by
+  # beta-rl-report --tuning; conf/experiment/fig4_1_tune.yaml); command-line overrides still win.
   - optional tuned: ${algo}_${env}_${dist}
   - override hydra/help: beta_rl  # `beta-rl --help` (conf/hydra/help/beta_rl.yaml)
   - _self_

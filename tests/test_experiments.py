@@ -116,6 +116,14 @@ def test_tuned_defaults_follow_the_algo_env_dist_choice_and_yield_to_overrides()
     # A command-line value wins over the tuned one; another algorithm reads no ac file.
     assert compose_config("algo.lr_actor=0.123").algo.lr_actor == 0.123
     assert "lr_actor" not in compose_config("algo=trpo").algo
+    # The tuning protocol's runs start from the groups' values, not from earlier winners: a key
+    # that a tuned file sets and the grid does not (MountainCar Beta's normalize_advantage) keeps
+    # its group default there, and so do the settings that beta-rl-report --tuning recomposes.
+    tuned_mc = compose_config("env=mountaincar")
+    assert tuned_mc.algo.normalize_advantage is True and tuned_mc.algo.lr_critic == 0.3
+    grid = compose_config("env=mountaincar", "+fig4_1_variant=beta", "+experiment=fig4_1_tune")
+    assert grid.algo.normalize_advantage is False and grid.algo.lr_critic == 1.0
+    assert grid.algo.lr_actor == compose_config("env=mountaincar", "~tuned").algo.lr_actor
 
 
 def test_tuning_table_picks_the_best_mean_final_return(main, tmp_path):
@@ -153,12 +161,12 @@ def test_tuning_table_picks_the_best_mean_final_return(main, tmp_path):
     # The committed record of a sweep (its curves CSV) stands for it: seeds can be added later.
     csv = export_curves(first, tmp_path / "first.csv")
     assert tuning([csv, more]) == tuning([first, more])
-    with pytest.raises(KeyError, match=r"seed 100 of lr_actor=\S+ lr_critic=1.0 is in two"):
+    with pytest.raises(KeyError, match=r"seed 100 of lr_actor=\S+ lr_critic=1.0 normalize_advantage=False is in two"):
         tuning([first, csv])
     # A setting that lacks a seed the others have (a run that did not finish) cannot win.
     for p in more.iterdir():
         if p.is_dir() and OmegaConf.load(p / ".hydra" / "config.yaml").algo.lr_actor == winner:
             (p / "learning_curve.png").unlink()
     table = tuning([csv, more])
-    assert f"| **lr_actor={loser} lr_critic=1.0** | 100,101 |" in table
-    assert f"| lr_actor={winner} lr_critic=1.0 | 100 |" in table
+    assert f"| **lr_actor={loser} lr_critic=1.0 normalize_advantage=False** | 100,101 |" in table
+    assert f"| lr_actor={winner} lr_critic=1.0 normalize_advantage=False | 100 |" in table

@@ -45,25 +45,12 @@ def test_gate_trpo_learns_inverted_pendulum(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "seed",
-    [
-        pytest.param(
-            0,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="the protocol's Beta setting (conf/tuned/ac_mountaincar_beta.yaml, "
-                "lr_actor 0.03) never reaches the goal on seeds 0 and 5 (README, Figure 4.1)",
-            ),
-        ),
-        1,
-        2,
-    ],
-)
+@pytest.mark.parametrize("seed", [0, 5])
 def test_actor_critic_reaches_the_mountaincar_goal(tmp_path, seed):
     """The Beta actor-critic with its tuned defaults drives up the hill: a deterministic return
-    of at least 80 (the goal's +100 less the action cost) at the default budget. Seed 0 is one of
-    the two of ten that do not (strict: a fix shows up as XPASS)."""
+    of at least 80 (the goal's +100 less the action cost) at the default budget. Seeds 0 and 5
+    never reached the goal with the plain TD error (lr_actor 0.03); the protocol's setting with
+    the normalized TD error reaches it on all ten (README, Figure 4.1)."""
     cfg = compose_config("env=mountaincar", f"seed={seed}", "logger=none")
     train(cfg, tmp_path)
     evals = read_metrics(tmp_path)["eval/return"]

@@ -227,8 +227,19 @@ def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
     mc = [r for r in out.splitlines() if r.startswith("| mountaincar | dist=")]
     assert len(mc) == 2 and all("| 10 | 200,000 |" in r and "| 80 |" in r for r in mc)
     # The README's claims table, C1 and C2 (point estimates; the intervals need --reps 2000).
-    assert "| mountaincar | — | 0.80 [" in out and "| 6.83 [" in out.split("| mountaincar | — |")[1]
+    assert "| mountaincar | — | 1.00 [" in out and "| 6.42 [" in out.split("| mountaincar | — |")[1]
     assert "| pendulum | — | 0.10 [" in out and "| 0.91 [" in out.split("| pendulum | — |")[1]
+
+
+@pytest.mark.slow  # ~20 s: composes the overrides of the 535 committed tuning runs
+def test_the_committed_tuning_curves_give_the_tuned_defaults(tmp_path):
+    committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_1_tune_curves.csv"
+    table = tuning(committed, write=tmp_path)
+    tuned = Path(__file__).parents[1] / "conf" / "tuned"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in tuned.iterdir())
+    for p in tmp_path.iterdir():
+        assert OmegaConf.load(p) == OmegaConf.load(tuned / p.name), p.name
+    assert table.count("**") == 4 * 4  # one winner per (task, dist)
 
 
 def test_the_committed_trpo_reruns_give_the_claims_row(tmp_path, capsys):

@@ -12,8 +12,8 @@ lr_actor: 0.1         # SGD, actor: the tuning protocol's choice for Beta on Pen
 lr_critic: 1.0        # SGD, critic (semi-gradient TD(0)); likewise
 max_grad_norm: 10     # gradient-norm clip, actor and critic apart: bounds an SGD step. The Gaussian's
                       # score (a − μ)/σ² reached norms of 10³ on Pendulum (then NaN); Beta's stayed < 3
-normalize_advantage: false  # true: the actor's TD error divided by its running RMS (not in §4.1;
-                            # under evaluation, the fig4_1 protocol has not been run with it)
+normalize_advantage: false  # true: the actor's TD error divided by its running RMS (not in §4.1).
+                            # The fig4_1 protocol chose it for Beta on MountainCar (conf/tuned/)
 rbf:
   components: 100                    # features per bandwidth: 4 × 100 = 400 (§4.1)
   bandwidths: [5.0, 2.0, 1.0, 0.5]   # RBF γ values used by the thesis' author

@@ -8,9 +8,13 @@
 # was added, for both tasks and both distributions, after stage 1 alone had picked a Beta rate
 # that never reached MountainCar's goal on 2 of the 10 reported seeds; docs/results/fig4_1.md.)
 # The Gaussian gets its σ choices of §4 on top (σ² by softplus, or σ in [1e-4, h] by tanh) and
-# two initial σ (0.5·h, 0.8·h): 4 times Beta's grid. The winners are the
-# conf/tuned/ac_<env>_<dist>.yaml defaults.
+# two initial σ (0.5·h, 0.8·h): 4 times Beta's grid. MountainCar's grid also has
+# algo.normalize_advantage ∈ {false, true} for both distributions (the actor's TD error divided by
+# its running RMS: added after the diagnosis of Beta's failed seeds there, docs/results/fig4_1.md);
+# Pendulum's was run with false only. The winners are the conf/tuned/ac_<env>_<dist>.yaml defaults.
 #   beta-rl -m hydra/launcher=joblib +experiment=fig4_1_tune        # stage 1: 300 jobs
+#   beta-rl -m hydra/launcher=joblib +experiment=fig4_1_tune env=mountaincar \
+#       algo.normalize_advantage=true                                # stage 1, MountainCar: +150
 #   beta-rl -m hydra/launcher=joblib +experiment=fig4_1_tune env=E +fig4_1_variant=V \
 #       algo.lr_actor=A algo.lr_critic=C seed=103,104,105,106,107    # stage 2: per finalist
 #   beta-rl-report --tuning STAGE1_SWEEP STAGE2_SWEEP... --write-tuned conf/tuned
@@ -19,6 +23,7 @@
 defaults:
   - override /algo: ac
   - override /logger: csv
+  - override /tuned: null  # the grid's runs start from the groups' values, not from earlier winners
 
 experiment:
   name: fig4_1_tune
