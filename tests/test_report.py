@@ -249,6 +249,10 @@ def test_the_committed_trpo_reruns_give_the_claims_row(tmp_path, capsys):
     assert len(rows) == 2 and all("| 10 | 1,004,800 |" in r and "| 500 |" in r for r in rows)
     # The README's claims table, C3 (point estimates).
     assert "| inverted_pendulum | — | 0.55 [" in out and "| 1.00 [" in out
+    # C4: InvertedDoublePendulum, 10 seeds per dist.
+    rows = [r for r in out.splitlines() if r.startswith("| inverted_double_pendulum | dist=")]
+    assert len(rows) == 2 and all("| 10 | 1,011,968 |" in r and "| 4670.5 |" in r for r in rows)
+    assert "| inverted_double_pendulum | — | 0.83 [" in out and "| 1.16 [" in out
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
