@@ -248,15 +248,18 @@ def test_the_committed_trpo_reruns_give_the_claims_row(tmp_path, capsys):
     rows = [r for r in out.splitlines() if r.startswith("| inverted_pendulum | dist=")]
     assert len(rows) == 2 and all("| 10 | 1,004,800 |" in r and "| 500 |" in r for r in rows)
     # The README's claims table, C3 (point estimates).
-    assert "| inverted_pendulum | — | 0.55 [" in out and "| 1.00 [" in out
+    assert "| inverted_pendulum | — | 0.55 [" in out
+    assert "| 1.00 [" in out.split("| inverted_pendulum | — |")[1].splitlines()[0]
     # C4: InvertedDoublePendulum, 10 seeds per dist.
     rows = [r for r in out.splitlines() if r.startswith("| inverted_double_pendulum | dist=")]
     assert len(rows) == 2 and all("| 10 | 1,011,968 |" in r and "| 4670.5 |" in r for r in rows)
-    assert "| inverted_double_pendulum | — | 0.83 [" in out and "| 1.16 [" in out
+    assert "| inverted_double_pendulum | — | 0.83 [" in out
+    assert "| 1.16 [" in out.split("| inverted_double_pendulum | — |")[1].splitlines()[0]
     # C5: Humanoid, 10 seeds per dist (the Gaussian first to the preset's 287.9; Beta ends higher).
     rows = [r for r in out.splitlines() if r.startswith("| humanoid | dist=")]
     assert len(rows) == 2 and all("| 10 | 1,000,960 |" in r and "| 287.9 |" in r for r in rows)
-    assert "| humanoid | — | 0.97 [" in out and "| 2.00 [" in out.split("| humanoid | — |")[1]
+    assert "| humanoid | — | 0.97 [" in out
+    assert "| 2.00 [" in out.split("| humanoid | — |")[1].splitlines()[0]
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
