@@ -476,19 +476,44 @@ def aggregate_over_tasks(pairs: Sequence[tuple[Group, Group]], reps: int = REPS)
     return out
 
 
-def _pairs(groups: Sequence[Group]) -> list[tuple[Group, Group, str]]:
-    """``(beta, gaussian, rest)``: groups of one panel whose labels differ only in the dist."""
+def _value(g: Group, key: str) -> str | None:
+    """The value of override ``key`` in the group's label, or None."""
+    return next((t.split("=", 1)[1] for t in g.label.split() if t.startswith(f"{key}=")), None)
+
+
+def _order(value: str) -> tuple:
+    """Numbers in numeric order (0.25 < 1 < 4), before other values in text order."""
+    try:
+        return (0, float(value), "")
+    except ValueError:
+        return (1, 0.0, value)
+
+
+def _pairs(groups: Sequence[Group], versus: str = "dist") -> list[tuple[Group, Group, str]]:
+    """``(a, b, rest)``: groups of one panel whose labels differ only in the ``versus`` override:
+    Beta against each Gaussian for ``dist``; for another key, each of its values against the
+    panel's lowest (e.g. ``replay_ratio=4`` against ``replay_ratio=0.25``)."""
 
     def rest(g: Group) -> str:
-        return " ".join(t for t in g.label.split() if not t.startswith("dist=")) or "—"
+        return " ".join(t for t in g.label.split() if not t.startswith(f"{versus}=")) or "—"
 
     out = []
-    for b in groups:
-        if b.dist != "beta":
+    if versus == "dist":
+        for b in groups:
+            if b.dist != "beta":
+                continue
+            for g in groups:
+                if g.dist.startswith("gaussian") and g.panel == b.panel and rest(g) == rest(b):
+                    out.append((b, g, rest(b)))
+        return out
+    for a in groups:
+        if _value(a, versus) is None:
             continue
-        for g in groups:
-            if g.dist.startswith("gaussian") and g.panel == b.panel and rest(g) == rest(b):
-                out.append((b, g, rest(b)))
+        same = [g for g in groups if g.panel == a.panel and rest(g) == rest(a)]
+        base = min((g for g in same if _value(g, versus) is not None),
+                   key=lambda g: _order(_value(g, versus)))  # fmt: skip
+        if a is not base:
+            out.append((a, base, rest(a)))
     return out
 
 
@@ -513,9 +538,14 @@ def load_curves(source: str | Path, metric: str = "eval/return", panel: str = "e
 
 
 def report_table(
-    groups: Sequence[Group], panel: str = "env", reps: int = REPS, budget_given: bool = False
+    groups: Sequence[Group],
+    panel: str = "env",
+    reps: int = REPS,
+    budget_given: bool = False,
+    versus: str = "dist",
 ) -> str:
-    """The markdown of the report: the groups' table, Beta against Gaussian, and the caption."""
+    """The markdown of the report: the groups' table, the pairs of :func:`_pairs` (Beta against
+    Gaussian by default), and the caption."""
     any_iqm = any(g.n >= MIN_RUNS_IQM for g in groups)
     any_threshold = any(g.threshold is not None for g in groups)
     tianshou = any(g.algo == "trpo" and g.env in TIANSHOU_TRPO_1M for g in groups)
@@ -558,13 +588,15 @@ def report_table(
             ref = TIANSHOU_TRPO_1M.get(g.env) if g.algo == "trpo" else None
             row.append(f"{ref[0]:,.0f} ± {ref[1]:,.0f}" if ref else "—")
         lines.append("| " + " | ".join(row) + " |")
-    pairs = _pairs(groups)
+    pairs = _pairs(groups, versus)
+    a_name, b_name = ("Beta", "Gaussian") if versus == "dist" else ("A", "B")
     if pairs:
         lines += [
             "",
-            f"| {panel} | group | P(Beta > Gaussian) [95% CI] | final return: Beta − Gaussian "
+            f"| {panel} | group{'' if versus == 'dist' else ': A vs B'} "
+            f"| P({a_name} > {b_name}) [95% CI] | final return: {a_name} − {b_name} "
             f"({'IQM, or mean below 4 runs' if any_iqm else 'means'}) "
-            "| frames to the threshold: Beta / Gaussian [95% CI] |",
+            f"| frames to the threshold: {a_name} / {b_name} [95% CI] |",
             "| --- | --- | --- | --- | --- |",
         ]
         by_rest: dict[tuple[str, str], list] = defaultdict(list)
@@ -580,11 +612,15 @@ def report_table(
                 ratio = _ci(c["ratio"], "{:.2f}")
             else:
                 ratio = f"{c['ratio'][0]:.2f} (means, n = {b.n}, {g.n}: no interval)"
-            vs = "" if len({x.label for _, x, _ in pairs if x.panel == b.panel}) == 1 else (
-                f" vs {g.label}"
-            )  # fmt: skip
-            lines.append(f"| {b.panel} | {rest}{vs} | {poi} | {c['diff']:+.1f} | {ratio} |")
-        for (rest, _), tasks in by_rest.items():
+            if versus != "dist":
+                name = f"{versus}={_value(b, versus)} vs {versus}={_value(g, versus)}"
+                name += "" if rest == "—" else f" ({rest})"
+            elif len({x.label for _, x, _ in pairs if x.panel == b.panel}) == 1:
+                name = rest
+            else:
+                name = f"{rest} vs {g.label}"
+            lines.append(f"| {b.panel} | {name} | {poi} | {c['diff']:+.1f} | {ratio} |")
+        for (rest, _), tasks in by_rest.items() if versus == "dist" else ():
             agg = aggregate_over_tasks(tasks, reps)
             if agg is not None:
                 lines.append(
@@ -612,10 +648,10 @@ def report_table(
             "Frames to the threshold (fixed in the preset before the runs, `experiment.thresholds`,"
             " or `--threshold`): a run's first evaluation at or above it; a run that never reaches"
             " it within the budget is counted at the budget (marked ≥: right-censored, so its "
-            "true value is larger and a group's frames are a lower bound). Ratio below 1: Beta "
-            "reaches it in fewer frames."
+            "true value is larger and a group's frames are a lower bound). Ratio below 1: "
+            f"{a_name} reaches it in fewer frames."
         )
-    if pairs:
+    if pairs and versus == "dist":
         caption.append(
             "P(Beta > Gaussian): rliable's probability of improvement of the final returns "
             "(the chance that a random Beta run ends above a random Gaussian run; 0.5: no "
@@ -627,6 +663,12 @@ def report_table(
                 if any_iqm
                 else "."
             )
+        )
+    elif pairs:
+        caption.append(
+            f"A vs B: two groups of a panel that differ only in {versus}, B the panel's lowest "
+            f"{versus}. P(A > B): rliable's probability of improvement of the final returns (the "
+            "chance that a random run of A ends above a random run of B; 0.5: no difference)."
         )
     if tianshou:
         caption.append(
@@ -644,6 +686,7 @@ def report(
     budget: float | None = None,
     reps: int = REPS,
     out: str | Path | None = None,
+    versus: str = "dist",
 ) -> tuple[Path, Path]:
     """Write ``report.md`` (:func:`report_table`) and ``report.png``: per panel the learning
     curves (IQM with its 95% pointwise stratified-bootstrap band from 4 runs on; below, the
@@ -661,6 +704,9 @@ def report(
         reps: bootstrap replications.
         out: the directory to write to (default: the (first) sweep directory; for a CSV, the
             current directory, as ``<csv stem>_report.md`` and ``.png``).
+        versus: the override the comparison table pairs groups by: ``dist`` (Beta against
+            Gaussian), or another key, each of its values against the panel's lowest (e.g.
+            ``--panel dist --versus replay_ratio``).
     """
     from rliable import library as rly
 
@@ -687,6 +733,10 @@ def report(
     for c in curves:
         by_group[(c.panel, c.label)].append(c)
     groups = [summarize(by_group[k], threshold, budget, reps) for k in sorted(by_group)]
+    if versus != "dist" and not _pairs(groups, versus):
+        labels = sorted({g.label for g in groups})
+        raise KeyError(f"--versus {versus}: no two groups of a panel differ only in it "
+                       f"(the groups: {', '.join(labels)})")  # fmt: skip
     panels = sorted({g.panel for g in groups})
     fig = Figure(figsize=(5.5 * len(panels), 7.4), dpi=100)
     axes = fig.subplots(2, len(panels), squeeze=False)
@@ -743,7 +793,7 @@ def report(
     out.mkdir(parents=True, exist_ok=True)
     png, md = out / f"{stem}.png", out / f"{stem}.md"
     fig.savefig(png)
-    md.write_text(report_table(groups, panel, reps, budget is not None))
+    md.write_text(report_table(groups, panel, reps, budget is not None, versus))
     return png, md
 
 
@@ -1061,6 +1111,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--metric", default="eval/return")
     parser.add_argument("--panel", default="env", help="env, or an override key (replay_ratio)")
     parser.add_argument(
+        "--versus",
+        default="dist",
+        metavar="KEY",
+        help="compare groups that differ in this override: dist (Beta against Gaussian, the"
+        " default), or e.g. replay_ratio (each value against the panel's lowest; with --panel"
+        " dist)",
+    )
+    parser.add_argument(
         "--threshold",
         type=float,
         help="the return to reach (default: the preset's experiment.thresholds.<env>)",
@@ -1115,6 +1173,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             args.budget,
             args.reps,
             args.out,
+            args.versus,
         )
     )
     print(md.read_text(), end="")

@@ -280,6 +280,31 @@ def test_the_installed_command_on_a_sweep(tmp_path):
     assert png.stat().st_size > 5000 and md.read_text() in out.stdout
 
 
+def test_versus_compares_the_values_of_another_override(tmp_path, capsys):
+    """``--panel dist --versus KEY`` (C8: does a higher replay ratio help each distribution?):
+    per distribution, each value of KEY against the lowest, in numeric order."""
+    sweep, job = tmp_path / "sweep", 0
+    for dist in ("beta", "gaussian"):
+        for lr, level in ((0.1, -100.0), (0.01, -300.0), (0.05, -200.0)):
+            for seed in range(4):
+                # The Gaussian: the same return whatever the lr or seed.
+                top = level + seed if dist == "beta" else -300.0
+                _job(sweep, job, np.full(FRAMES.size, top), seed=seed, dist=dist, lr=lr)
+                job += 1
+    out = _table(capsys, sweep, "--panel", "dist", "--versus", "algo.lr_actor", "--threshold", -250)
+    assert "| dist | group: A vs B | P(A > B) [95% CI] |" in out
+    row = "| dist=beta | algo.lr_actor=0.1 vs algo.lr_actor=0.01 | 1.00 [1.00, 1.00] | +200.0 | "
+    assert row in out and "| dist=beta | algo.lr_actor=0.05 vs algo.lr_actor=0.01 | 1.00 [" in out
+    # Equal runs: P = 0.5 exactly (every pair a tie), and no 'all' row across the panels.
+    row = "| dist=gaussian | algo.lr_actor=0.1 vs algo.lr_actor=0.01 | 0.50 [0.50, 0.50] | +0.0 | "
+    assert row in out
+    assert "| all " not in out and "B the panel's lowest algo.lr_actor" in out
+    with pytest.raises(SystemExit) as exit_:
+        main([str(sweep), "--panel", "dist", "--versus", "seed"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and "--versus seed" in err
+
+
 def test_a_bad_panel_is_one_line_and_exit_code_2(tmp_path, capsys):
     sweep = _sweep(tmp_path, seeds=1)
     with pytest.raises(SystemExit) as exit_:

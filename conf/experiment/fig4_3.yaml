@@ -28,6 +28,16 @@ experiment:
   # One value for every replay ratio: thresholds are per task.
   thresholds:
     atv: 22.05
+  # The verdicts of C7 and C8, fixed on 2026-12-21 with r = 0.25 in and before r = 1 and 4 ran.
+  # The two metrics are the report's: the final return (P(A > B), rliable interval) and the frames
+  # to the threshold (A / B, interval). A is better than B when P's interval lies above 0.5 or
+  # the frames ratio's lies below 1, and worse on neither.
+  # C7 (Beta better at every ratio), `beta-rl-report CURVES --panel replay_ratio`: supported if
+  # Beta is better than the Gaussian at all three ratios; reversed if the Gaussian is better at
+  # all three; otherwise not supported.
+  # C8 (higher ratios help Beta, not the Gaussian), `--panel dist --versus replay_ratio`, r = 4
+  # against r = 0.25 in each distribution: supported if r = 4 is better for Beta and not for the
+  # Gaussian; reversed if better for the Gaussian and not for Beta; otherwise not supported.
 
 total_frames: ${experiment.frames.${experiment.scale}}
 algo:
