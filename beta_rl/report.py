@@ -476,7 +476,7 @@ def aggregate_over_tasks(pairs: Sequence[tuple[Group, Group]], reps: int = REPS)
     return out
 
 
-def _value(g: Group, key: str) -> str | None:
+def _value(g: Group | Curve, key: str) -> str | None:
     """The value of override ``key`` in the group's label, or None."""
     return next((t.split("=", 1)[1] for t in g.label.split() if t.startswith(f"{key}=")), None)
 
@@ -492,7 +492,8 @@ def _order(value: str) -> tuple:
 def _pairs(groups: Sequence[Group], versus: str = "dist") -> list[tuple[Group, Group, str]]:
     """``(a, b, rest)``: groups of one panel whose labels differ only in the ``versus`` override:
     Beta against each Gaussian for ``dist``; for another key, each of its values against the
-    panel's lowest (e.g. ``replay_ratio=4`` against ``replay_ratio=0.25``)."""
+    panel's lowest (e.g. ``replay_ratio=4`` against ``replay_ratio=0.25``). Only ``panel``,
+    ``label`` and ``dist`` are read, so a :class:`Curve` can stand for its group."""
 
     def rest(g: Group) -> str:
         return " ".join(t for t in g.label.split() if not t.startswith(f"{versus}=")) or "—"
@@ -732,11 +733,12 @@ def report(
     by_group: dict[tuple[str, str], list[Curve]] = defaultdict(list)
     for c in curves:
         by_group[(c.panel, c.label)].append(c)
-    groups = [summarize(by_group[k], threshold, budget, reps) for k in sorted(by_group)]
-    if versus != "dist" and not _pairs(groups, versus):
-        labels = sorted({g.label for g in groups})
+    # A bad --versus fails before the bootstrap (one run per group stands for it: same labels).
+    if versus != "dist" and not _pairs([by_group[k][0] for k in sorted(by_group)], versus):
+        labels = sorted({label for _, label in by_group})
         raise KeyError(f"--versus {versus}: no two groups of a panel differ only in it "
                        f"(the groups: {', '.join(labels)})")  # fmt: skip
+    groups = [summarize(by_group[k], threshold, budget, reps) for k in sorted(by_group)]
     panels = sorted({g.panel for g in groups})
     fig = Figure(figsize=(5.5 * len(panels), 7.4), dpi=100)
     axes = fig.subplots(2, len(panels), squeeze=False)

@@ -161,7 +161,10 @@ def test_tuning_table_picks_the_best_mean_final_return(main, tmp_path):
     # The committed record of a sweep (its curves CSV) stands for it: seeds can be added later.
     csv = export_curves(first, tmp_path / "first.csv")
     assert tuning([csv, more]) == tuning([first, more])
-    with pytest.raises(KeyError, match=r"seed 100 of lr_actor=\S+ lr_critic=1.0 normalize_advantage=False is in two"):
+    with pytest.raises(
+        KeyError,
+        match=r"seed 100 of lr_actor=\S+ lr_critic=1.0 normalize_advantage=False is in two",
+    ):
         tuning([first, csv])
     # A setting that lacks a seed the others have (a run that did not finish) cannot win.
     for p in more.iterdir():
