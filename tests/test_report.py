@@ -265,19 +265,25 @@ def test_the_committed_trpo_reruns_give_the_claims_row(tmp_path, capsys):
 def test_the_committed_atv_reruns_give_the_claims_rows(tmp_path, capsys):
     committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_3_curves.csv"
     out = _table(capsys, committed, "--panel", "replay_ratio", "--out", tmp_path)
-    for r in ("0.25", "1"):
+    for r in ("0.25", "1", "4"):
         rows = [x for x in out.splitlines() if x.startswith(f"| replay_ratio={r} | dist=")]
         assert len(rows) == 2 and all("| 5 | 500,000 |" in x and "| 22.05 |" in x for x in rows)
+    assert "| all 3 | — | 0.32 [" in out
     # C7 (point estimates): P(Beta > Gaussian) and the frames ratio, each in its ratio's row.
-    for r, poi, ratio in (("0.25", "0.48", "0.30"), ("1", "0.28", "0.41")):
+    for r, poi, ratio in (("0.25", "0.48", "0.30"), ("1", "0.28", "0.41"), ("4", "0.20", "0.50")):
         row = next(x for x in out.splitlines() if x.startswith(f"| replay_ratio={r} | — |"))
         assert f"| {poi} [" in row and f"| {ratio} [" in row
     # C8: each ratio against 0.25 within each distribution.
     out = _table(
         capsys, committed, "--panel", "dist", "--versus", "replay_ratio", "--out", tmp_path
     )
-    for dist, poi, ratio in (("beta", "0.52", "0.81"), ("gaussian", "0.84", "0.59")):
-        head = f"| dist={dist} | replay_ratio=1 vs replay_ratio=0.25 |"
+    for dist, r, poi, ratio in (
+        ("beta", "1", "0.52", "0.81"),
+        ("gaussian", "1", "0.84", "0.59"),
+        ("beta", "4", "0.92", "0.43"),
+        ("gaussian", "4", "1.00", "0.26"),
+    ):
+        head = f"| dist={dist} | replay_ratio={r} vs replay_ratio=0.25 |"
         row = next(x for x in out.splitlines() if x.startswith(head))
         assert f"| {poi} [" in row and f"| {ratio} [" in row
 
