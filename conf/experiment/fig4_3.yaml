@@ -28,7 +28,8 @@ experiment:
   # One value for every replay ratio: thresholds are per task.
   thresholds:
     atv: 22.05
-  # The verdicts of C7 and C8, fixed on 2026-12-21 with r = 0.25 in and before r = 1 and 4 ran.
+  # The verdicts of C7 and C8, fixed on 2026-12-21 with r = 0.25 in, before any r = 1 or 4 run
+  # had finished.
   # The two metrics are the report's: the final return (P(A > B), rliable interval) and the frames
   # to the threshold (A / B, interval). A is better than B when P's interval lies above 0.5 or
   # the frames ratio's lies below 1, and worse on neither.
