@@ -507,14 +507,13 @@ def _pairs(groups: Sequence[Group], versus: str = "dist") -> list[tuple[Group, G
                 if g.dist.startswith("gaussian") and g.panel == b.panel and rest(g) == rest(b):
                     out.append((b, g, rest(b)))
         return out
-    for a in groups:
-        if _value(a, versus) is None:
-            continue
-        same = [g for g in groups if g.panel == a.panel and rest(g) == rest(a)]
-        base = min((g for g in same if _value(g, versus) is not None),
-                   key=lambda g: _order(_value(g, versus)))  # fmt: skip
-        if a is not base:
-            out.append((a, base, rest(a)))
+    alike: dict[tuple[str, str], list] = defaultdict(list)  # (panel, rest): its groups
+    for g in groups:
+        if _value(g, versus) is not None:
+            alike[(g.panel, rest(g))].append(g)
+    for (_, r), same in alike.items():
+        base, *others = sorted(same, key=lambda g: _order(_value(g, versus)))
+        out += [(a, base, r) for a in others]
     return out
 
 
