@@ -3,7 +3,7 @@
 # δ = 1, Gaussian σ in [1e-4, h]) on InvertedPendulum, InvertedDoublePendulum and Humanoid; the
 # learning rate of each job drawn log-uniformly from [1e-4, 5e-4] (the paper's range),
 # reproducibly from its seed; 3 tasks × 2 dists × 10 seeds (0–9; for Humanoid at least 5:
-# `hydra.sweeper.params.env=humanoid hydra.sweeper.params.seed=0,1,2,3,4`).
+# `env=humanoid seed=0,1,2,3,4`).
 #   beta-rl -m +experiment=fig4_2_acer [experiment.scale=quick]
 defaults:
   - override /algo: acer
