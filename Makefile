@@ -36,10 +36,10 @@ run: install
 	$(BIN)/beta-rl $(ARGS)
 
 test: install-dev
-	$(BIN)/python -m pytest -q -n auto
+	$(BIN)/python -m pytest -q -n auto --dist worksteal
 
 test-all: install-dev
-	$(BIN)/python -m pytest -q -n auto -m "slow or not slow or slurm"
+	$(BIN)/python -m pytest -q -n auto --dist worksteal -m "slow or not slow or slurm"
 
 # A one-node SLURM cluster on this machine (as root: installs slurm-wlm and munge), the sweep
 # test against it (tests/test_slurm.py: 4 jobs, one requeued mid-run), then the cluster stopped.

@@ -39,7 +39,6 @@ import numpy as np
 from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
 from matplotlib.ticker import EngFormatter
 from omegaconf import OmegaConf
-from scipy.stats import trim_mean
 
 from beta_rl.loggers import read_metrics
 
@@ -747,6 +746,8 @@ def report(
         finals = np.concatenate([g.finals for g in mine])
         pad = 0.05 * (finals.max() - finals.min()) or 1.0  # the profile's both ends in view
         taus = np.linspace(finals.min() - pad, finals.max() + pad, 101)
+        from scipy.stats import trim_mean  # here: a training run's end-of-run plot needs no scipy
+
         for g in mine:
             if g.n >= MIN_RUNS_IQM:
                 # Pointwise, as rliable's sample-efficiency curves: the runs are resampled

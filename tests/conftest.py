@@ -98,3 +98,12 @@ def main(capsys, monkeypatch):
         return subprocess.CompletedProcess(["beta-rl", *args], code, out.out, out.err)
 
     return _run
+
+
+# The longest fast tests, started first: with one worker per core, a 45 s test collected last
+# leaves the other worker idle at the end (longest-first scheduling).
+LONG_FIRST = ("tests/test_learning.py::", "tests/test_graceful_stop.py::")
+
+
+def pytest_collection_modifyitems(items):
+    items.sort(key=lambda item: not item.nodeid.startswith(LONG_FIRST))  # stable: else unchanged

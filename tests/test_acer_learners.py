@@ -118,6 +118,7 @@ def test_a_nan_in_a_learner_stops_the_run_naming_the_iteration(tmp_path):
     assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["frames"] < 3000
 
 
+@pytest.mark.slow  # 36 s; the fast suite checks the two learners' checkpoint (above)
 def test_two_learners_killed_with_sigkill_resume_to_the_budget(tmp_path):
     """SIGKILL the main process: its learners end (they watch their parent); the same command
     with resume=auto continues every learner's replay and ends at the budget, each metric's

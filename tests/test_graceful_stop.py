@@ -182,6 +182,7 @@ def test_sigint_stops_trpo_on_inverted_double_pendulum_and_resume_continues(tmp_
     check_resumed(run_dir, args, frames + MORE["trpo"], tmp_path)
 
 
+@pytest.mark.slow  # the fast suite's stop: SIGINT on TRPO above; resumes: tests/test_*_runs.py
 def test_sigterm_stops_the_actor_critic_with_exit_code_143(tmp_path):
     run_dir, args, frames = stop_run("ac", signal.SIGTERM, tmp_path)
     check_resumed(run_dir, args, frames + MORE["ac"], tmp_path)

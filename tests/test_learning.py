@@ -1,5 +1,5 @@
-"""Learning tests. The gate (fast suite, `make test`): the default job must still learn, and so
-must TRPO on InvertedPendulum. The `slow` ones (`make test-all`) run longer budgets."""
+"""Learning tests. The gate (fast suite, `make test`): the default job must still learn, on two
+seeds. The `slow` ones (`make test-all`) run TRPO and longer budgets."""
 
 from __future__ import annotations
 
@@ -28,7 +28,8 @@ def test_gate_default_actor_critic_learns_pendulum(tmp_path, seed):
     assert final - untrained > 400 and final > -700, f"untrained {untrained:.0f}, final {evals}"
 
 
-def test_gate_trpo_learns_inverted_pendulum(tmp_path):
+@pytest.mark.slow  # 44 s: over the fast suite's 4 minutes on 2 cores
+def test_trpo_learns_inverted_pendulum_within_100k_frames(tmp_path):
     """TRPO with the Beta policy: from about 5-10 (untrained) to at least 500 of the 1,000
     steps within 100,000 frames (it balances the whole episode by 60,000-80,000)."""
     cfg = compose_config(
