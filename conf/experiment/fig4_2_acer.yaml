@@ -30,6 +30,19 @@ experiment:
     inverted_pendulum: 500.0
     inverted_double_pendulum: 4679.85
     humanoid: 331.3
+  # The verdict of C6, fixed on 2026-12-21 at 16:18 UTC, before any run of these reruns had
+  # finished (the first two, InvertedPendulum seed 0 of each distribution, were at 40% of their
+  # budget; their progress bars had shown evaluations of 1,000 for both).
+  # "Better" as in fig4_3.yaml: A is better than B when the interval of P(A > B) of the final
+  # return lies above 0.5 or that of the frames ratio A / B below 1, and worse on neither.
+  # "Unstable" (the thesis: the Gaussian "plummets ..., then repeats"): a run falls back when an
+  # evaluation after its first one at or above the threshold lies below the threshold; its
+  # fall-back share is the fraction of those later evaluations below it (runs that never reach
+  # the threshold have none). The Gaussian is less stable on a task when the interval of
+  # P(Beta's share < the Gaussian's) lies above 0.5.
+  # C6 (Beta better on all three, the Gaussian unstable): supported if Beta is better on all
+  # three tasks and the Gaussian less stable on at least two; reversed if the Gaussian is better
+  # on all three; otherwise not supported. Humanoid needs at least 5 seeds per distribution.
 
 total_frames: ${experiment.frames.${experiment.scale}}
 replay_ratio: 8
