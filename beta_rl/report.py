@@ -339,6 +339,8 @@ class Group:
     reach: np.ndarray | None  # per run: frames of its first evaluation >= threshold (or budget)
     reached: np.ndarray | None  # per run: did it reach the threshold within the budget
     reach_stats: tuple | None  # IQM of reach with its interval, from MIN_RUNS_IQM runs on
+    fallback: np.ndarray | None  # per run: its fall-back share (:func:`fallback_share`), NaN if
+    # it never reaches the threshold
 
     @property
     def n(self) -> int:
@@ -351,6 +353,17 @@ class Group:
         mean = self.curves.mean(0)
         i = int(np.argmax(mean))
         return float(mean[i]), float(self.curves[:, i].std()), float(self.grid[i])
+
+
+def fallback_share(values: np.ndarray, threshold: float) -> float:
+    """The fraction of a run's evaluations after its first one at or above ``threshold`` that
+    lie below it (0: it never falls back; NaN: it never reaches the threshold). The measure of
+    the thesis' "plummets ..., then repeats" fixed in ``conf/experiment/fig4_2_acer.yaml``."""
+    hit = np.nonzero(values >= threshold)[0]
+    if not hit.size:
+        return float("nan")
+    later = values[hit[0] + 1 :]
+    return float(np.mean(later < threshold)) if later.size else 0.0
 
 
 def _iqm_and_mean(s: np.ndarray) -> np.ndarray:
@@ -390,20 +403,22 @@ def summarize(
         threshold = first.threshold
     if threshold is None:
         threshold = preset_thresholds().get((first.algo, first.env))
-    reach = reached = reach_stats = None
+    reach = reached = reach_stats = fallback = None
     if threshold is not None:
         reach, reached = np.empty(len(curves)), np.zeros(len(curves), bool)
+        fallback = np.empty(len(curves))
         for i, c in enumerate(curves):
             x, y = _cut(c, budget)
             hit = np.nonzero(y >= threshold)[0]
             reached[i] = hit.size > 0
             reach[i] = x[hit[0]] if hit.size else budget  # never: counted at the budget
+            fallback[i] = fallback_share(y, threshold)
         if enough:
             point, ci = _bootstrap(reach.reshape(-1, 1), _iqm_and_mean, reps)
             reach_stats = (point[0], ci[0, 0], ci[1, 0])
     return Group(
         first.panel, first.label, first.algo, first.env, first.dist, [c.seed for c in curves],
-        budget, finals, grid, matrix, stats, threshold, reach, reached, reach_stats,
+        budget, finals, grid, matrix, stats, threshold, reach, reached, reach_stats, fallback,
     )  # fmt: skip
 
 
@@ -427,7 +442,10 @@ def compare(beta: Group, gaussian: Group, reps: int = REPS) -> dict:
         when both have MIN_RUNS_IQM runs, else ``(point, None, None)``; ``diff``: Beta − Gaussian of
         the groups' IQM (or mean); ``ratio``: frames to the threshold, Beta / Gaussian, of the
         groups' IQM (or mean) of per-run frames (a run that never reaches it counted at the
-        budget), ``(point, lo, hi)`` or None without a threshold.
+        budget), ``(point, lo, hi)`` or None without a threshold; ``steady``: P(Beta's fall-back
+        share < the Gaussian's) over the runs that reach the threshold (ties count half),
+        ``(point, lo, hi)`` with its interval when both groups have MIN_RUNS_IQM such runs,
+        ``(point, None, None)`` with fewer, None without a threshold or such runs.
     """
     enough = min(beta.n, gaussian.n) >= MIN_RUNS_IQM
     b, g = beta.finals.reshape(-1, 1), gaussian.finals.reshape(-1, 1)
@@ -436,7 +454,12 @@ def compare(beta: Group, gaussian: Group, reps: int = REPS) -> dict:
         poi = (point[0], ci[0, 0], ci[1, 0])
     else:
         poi = (float(_poi(b, g)[0]), None, None)
-    out = {"poi": poi, "diff": _point(beta.finals) - _point(gaussian.finals), "ratio": None}
+    out = {
+        "poi": poi,
+        "diff": _point(beta.finals) - _point(gaussian.finals),
+        "ratio": None,
+        "steady": None,
+    }
     if beta.reach is not None and gaussian.reach is not None:
         stat = iqm if enough else np.mean
 
@@ -450,6 +473,13 @@ def compare(beta: Group, gaussian: Group, reps: int = REPS) -> dict:
             out["ratio"] = (point[0], ci[0, 0], ci[1, 0])
         else:
             out["ratio"] = (float(ratio(beta.reach, gaussian.reach)[0]), None, None)
+        # Lower shares are better: P(-share_B > -share_G) is P(share_B < share_G).
+        fb, fg = (-f[~np.isnan(f)].reshape(-1, 1) for f in (beta.fallback, gaussian.fallback))
+        if min(len(fb), len(fg)) >= MIN_RUNS_IQM:
+            point, ci = _bootstrap([fb, fg], _poi, reps)
+            out["steady"] = (point[0], ci[0, 0], ci[1, 0])
+        elif min(len(fb), len(fg)) > 0:
+            out["steady"] = (float(_poi(fb, fg)[0]), None, None)
     return out
 
 
@@ -555,6 +585,7 @@ def report_table(
     if any_threshold:
         head += ["threshold", "frames to it, per run"]
         head.append("frames to it: IQM [95% CI]" if any_iqm else "frames to it: mean")
+        head.append("fall-back share: mean (runs that fall back / reach it)")
     if tianshou:
         head.append("Tianshou TRPO 1M (max of mean curve ± std, 10 seeds)")
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
@@ -573,7 +604,7 @@ def report_table(
         row.append(f"{best:.1f} ± {std:.1f} ({at:,.0f})")
         if any_threshold:
             if g.threshold is None:
-                row += ["—", "—", "—"]
+                row += ["—", "—", "—", "—"]
             else:
                 per_run = " ".join(
                     _k(f) if hit else f"≥{_k(f)}" for f, hit in zip(g.reach, g.reached, strict=True)
@@ -583,6 +614,12 @@ def report_table(
                     row.append("IQM " + _ci(g.reach_stats, "{:,.0f}"))
                 else:
                     row.append(f"mean (n = {g.n}): {g.reach.mean():,.0f}")
+                shares = g.fallback[~np.isnan(g.fallback)]
+                row.append(
+                    f"{shares.mean():.2f} ({int((shares > 0).sum())}/{len(shares)})"
+                    if len(shares)
+                    else "— (none reach it)"
+                )
         if tianshou:
             ref = TIANSHOU_TRPO_1M.get(g.env) if g.algo == "trpo" else None
             row.append(f"{ref[0]:,.0f} ± {ref[1]:,.0f}" if ref else "—")
@@ -590,14 +627,17 @@ def report_table(
     pairs = _pairs(groups, versus)
     a_name, b_name = ("Beta", "Gaussian") if versus == "dist" else ("A", "B")
     if pairs:
-        lines += [
-            "",
-            f"| {panel} | group{'' if versus == 'dist' else ': A vs B'} "
-            f"| P({a_name} > {b_name}) [95% CI] | final return: {a_name} − {b_name} "
-            f"({'IQM, or mean below 4 runs' if any_iqm else 'means'}) "
-            f"| frames to the threshold: {a_name} / {b_name} [95% CI] |",
-            "| --- | --- | --- | --- | --- |",
+        cols = [
+            panel,
+            f"group{'' if versus == 'dist' else ': A vs B'}",
+            f"P({a_name} > {b_name}) [95% CI]",
+            f"final return: {a_name} − {b_name} "
+            f"({'IQM, or mean below 4 runs' if any_iqm else 'means'})",
+            f"frames to the threshold: {a_name} / {b_name} [95% CI]",
         ]
+        if any_threshold:
+            cols.append(f"P({a_name} falls back less) [95% CI]")
+        lines += ["", "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
         by_rest: dict[tuple[str, str], list] = defaultdict(list)
         for b, g, rest in pairs:
             c = compare(b, g, reps)
@@ -618,7 +658,18 @@ def report_table(
                 name = rest
             else:
                 name = f"{rest} vs {g.label}"
-            lines.append(f"| {b.panel} | {name} | {poi} | {c['diff']:+.1f} | {ratio} |")
+            row = [b.panel, name, poi, f"{c['diff']:+.1f}", ratio]
+            if any_threshold:
+                steady = c["steady"]
+                if steady is None:
+                    row.append("—")
+                elif steady[1] is not None:
+                    row.append(_ci(steady, "{:.2f}"))
+                else:
+                    row.append(
+                        f"{steady[0]:.2f} (fewer than {MIN_RUNS_IQM} runs reach it: no interval)"
+                    )
+            lines.append("| " + " | ".join(row) + " |")
         for (rest, _), tasks in by_rest.items() if versus == "dist" else ():
             agg = aggregate_over_tasks(tasks, reps)
             if agg is not None:
@@ -626,6 +677,7 @@ def report_table(
                     f"| all {len(tasks)} | {rest} | "
                     f"{_ci(agg['poi'], '{:.2f}')} | normalized IQM: Beta "
                     f"{_ci(agg['beta'], '{:.2f}')}, Gaussian {_ci(agg['gaussian'], '{:.2f}')} | — |"
+                    + (" — |" if any_threshold else "")
                 )
     budget = "--budget" if budget_given else "the last evaluation all runs of the group have"
     caption = [
@@ -648,7 +700,11 @@ def report_table(
             " or `--threshold`): a run's first evaluation at or above it; a run that never reaches"
             " it within the budget is counted at the budget (marked ≥: right-censored, so its "
             "true value is larger and a group's frames are a lower bound). Ratio below 1: "
-            f"{a_name} reaches it in fewer frames."
+            f"{a_name} reaches it in fewer frames. Fall-back share: the fraction of a run's "
+            "evaluations after its first one at or above the threshold that lie below it "
+            "(runs that never reach it have none); its mean over the runs that reach it. "
+            f"P({a_name} falls back less): rliable's probability of improvement of the shares "
+            "(lower is better; ties count half), over the runs that reach the threshold."
         )
     if pairs and versus == "dist":
         caption.append(

@@ -19,11 +19,13 @@ from beta_rl.report import (
     compare,
     csv_curves,
     export_curves,
+    fallback_share,
     find_runs,
     iqm,
     load_curves,
     main,
     report,
+    report_table,
     summarize,
     tuning,
 )
@@ -147,6 +149,40 @@ def test_frames_to_the_threshold_ratio_with_its_interval(tmp_path):
     assert point == 0.5 and low <= 0.5 <= high and low >= 100 / 500 and high <= 0.5
     # Final returns: Beta 1, 1, 1, 1; the Gaussian 1, 1, 1, 0: P = (4 wins + 12 ties / 2) / 16.
     assert c["poi"][0] == 0.625
+
+
+def test_the_fall_back_share_and_which_distribution_falls_back_less():
+    """C6's "unstable" (conf/experiment/fig4_2_acer.yaml): the share of a run's evaluations
+    after it first reaches the threshold that lie below it, compared by P(share_B < share_G)."""
+    assert fallback_share(np.array([0, 600, 400, 700, 300.0]), 500) == 2 / 3
+    assert fallback_share(np.array([0, 100, 500.0]), 500) == 0.0  # reached at the last one
+    assert fallback_share(np.array([0, 600, 600.0]), 500) == 0.0
+    assert np.isnan(fallback_share(np.array([0, 100, 499.0]), 500))  # never reached: none
+    frames = np.arange(6) * 100.0
+    steady, plummets = np.array([0, 1, 1, 1, 1, 1.0]), np.array([0, 1, 0, 1, 0, 1.0])
+
+    def group(dist, runs):
+        curves = [
+            Curve("p", f"dist={dist}", s, "ac", "p", dist, frames, v) for s, v in enumerate(runs)
+        ]
+        return summarize(curves, threshold=1.0, reps=REPS)
+
+    beta = group("beta", [steady] * 4 + [np.zeros(6)])  # the last never reaches it: left out
+    gauss = group("gaussian", [plummets] * 3 + [steady])
+    np.testing.assert_allclose(gauss.fallback, [0.5, 0.5, 0.5, 0.0])
+    assert np.isnan(beta.fallback[-1])
+    c = compare(beta, gauss, reps=REPS)
+    # Beta's 4 shares of 0 against 0.5, 0.5, 0.5, 0: 12 wins and 4 ties of 16 pairs.
+    point, low, high = c["steady"]
+    assert point == (12 + 4 / 2) / 16 and low <= point <= high and high <= 1.0
+    assert compare(gauss, beta, reps=REPS)["steady"][0] == 1 - point
+    # Fewer than 4 runs that reach the threshold: the point alone.
+    assert compare(group("beta", [steady] * 3), gauss, reps=REPS)["steady"][1] is None
+    assert compare(group("beta", [np.zeros(6)] * 4), gauss, reps=REPS)["steady"] is None
+    table = report_table([beta, gauss])
+    assert "| 0.00 (0/4) |" in table and "| 0.38 (3/4) |" in table
+    row = next(line for line in table.splitlines() if line.startswith("| p | — |"))
+    assert row.split(" | ")[-1].startswith(f"{point:.2f} [")  # the pairs table's last column
 
 
 def test_the_curves_csv_gives_the_same_table_as_its_sweep(tmp_path):
