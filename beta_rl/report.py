@@ -712,9 +712,9 @@ def report_table(
             "(the chance that a random Beta run ends above a random Gaussian run; 0.5: no "
             "difference)"
             + (
-                "; the 'all' rows average it over the tasks and give the IQM of each "
-                "distribution's final returns min–max normalized per task (by the lowest and "
-                "highest final return of either distribution on that task)."
+                f"; the 'all' rows average it over the {panel} panels and give the IQM of each "
+                "distribution's final returns min–max normalized per panel (by the lowest and "
+                "highest final return of either distribution in that panel)."
                 if any_iqm
                 else "."
             )
