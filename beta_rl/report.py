@@ -449,13 +449,8 @@ def compare(beta: Group, gaussian: Group, reps: int = REPS) -> dict:
     """
     enough = min(beta.n, gaussian.n) >= MIN_RUNS_IQM
     b, g = beta.finals.reshape(-1, 1), gaussian.finals.reshape(-1, 1)
-    if enough:
-        point, ci = _bootstrap([b, g], _poi, reps)
-        poi = (point[0], ci[0, 0], ci[1, 0])
-    else:
-        poi = (float(_poi(b, g)[0]), None, None)
     out = {
-        "poi": poi,
+        "poi": _two_groups(b, g, _poi, reps, enough),
         "diff": _point(beta.finals) - _point(gaussian.finals),
         "ratio": None,
         "steady": None,
@@ -467,20 +462,21 @@ def compare(beta: Group, gaussian: Group, reps: int = REPS) -> dict:
             with np.errstate(divide="ignore", invalid="ignore"):
                 return np.array([stat(x) / stat(y)])
 
-        if enough:
-            point, ci = _bootstrap([beta.reach.reshape(-1, 1), gaussian.reach.reshape(-1, 1)],
-                                   ratio, reps)  # fmt: skip
-            out["ratio"] = (point[0], ci[0, 0], ci[1, 0])
-        else:
-            out["ratio"] = (float(ratio(beta.reach, gaussian.reach)[0]), None, None)
+        out["ratio"] = _two_groups(beta.reach.reshape(-1, 1), gaussian.reach.reshape(-1, 1),
+                                   ratio, reps, enough)  # fmt: skip
         # Lower shares are better: P(-share_B > -share_G) is P(share_B < share_G).
         fb, fg = (-f[~np.isnan(f)].reshape(-1, 1) for f in (beta.fallback, gaussian.fallback))
-        if min(len(fb), len(fg)) >= MIN_RUNS_IQM:
-            point, ci = _bootstrap([fb, fg], _poi, reps)
-            out["steady"] = (point[0], ci[0, 0], ci[1, 0])
-        elif min(len(fb), len(fg)) > 0:
-            out["steady"] = (float(_poi(fb, fg)[0]), None, None)
+        if min(len(fb), len(fg)) > 0:
+            out["steady"] = _two_groups(fb, fg, _poi, reps, min(len(fb), len(fg)) >= MIN_RUNS_IQM)
     return out
+
+
+def _two_groups(x: np.ndarray, y: np.ndarray, func, reps: int, interval: bool) -> tuple:
+    """``func(x, y)`` as ``(point, lo, hi)`` with its interval, or ``(point, None, None)``."""
+    if not interval:
+        return (float(func(x, y)[0]), None, None)
+    point, ci = _bootstrap([x, y], func, reps)
+    return (point[0], ci[0, 0], ci[1, 0])
 
 
 def aggregate_over_tasks(pairs: Sequence[tuple[Group, Group]], reps: int = REPS) -> dict | None:
