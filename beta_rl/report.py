@@ -820,20 +820,23 @@ def report(
                     if g.n >= MIN_RUNS_IQM
                     else ({"x": _profile(scores["x"], taus)}, None)
                 )
-            prof.plot(taus, profile["x"], color=line.get_color(), label=f"{g.label} (n={g.n})")
+            prof_band = ": 95% CI" if bands is not None else ""
+            prof.plot(
+                taus, profile["x"], color=line.get_color(), label=f"{g.label} (n={g.n}){prof_band}"
+            )
             if bands is not None:
                 prof.fill_between(taus, *bands["x"], alpha=0.2, color=line.get_color())
         shown = {g.threshold for g in mine if g.threshold is not None}
         for t in shown:
             ax.axhline(t, color="grey", ls="--", lw=1, label=f"threshold {t:g}")
-        ax.set_title(f"{name}: IQM with 95% CI from 4 runs, else mean with min–max", fontsize=9)
+        # The legend names each line's statistic and band (the title would not fit a panel).
+        ax.set_title(f"{name}: learning curves", fontsize=9)
         ax.set_xlabel("environment frames")
         ax.xaxis.set_major_formatter(EngFormatter())
         ax.set_ylabel(metric)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-        ci_note = " (95% CI from 4 runs)" if any(g.n >= MIN_RUNS_IQM for g in mine) else ""
-        prof.set_title(f"{name}: performance profile of the final returns{ci_note}", fontsize=9)
+        prof.set_title(f"{name}: performance profiles of the final returns", fontsize=9)
         prof.set_xlabel(f"τ (final return: mean of the last {LAST} evaluations)")
         prof.set_ylabel("fraction of runs with final return > τ")
         prof.set_ylim(-0.02, 1.02)
