@@ -328,12 +328,12 @@ def test_the_committed_acer_reruns_give_the_claims_row(tmp_path, capsys):
     committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_2_acer_curves.csv"
     out = _table(capsys, committed, "--out", tmp_path)
     rows = [r for r in out.splitlines() if r.startswith("| inverted_pendulum | dist=")]
-    assert len(rows) == 2 and all("| 8 | 1,000,000 |" in r and "| 500 |" in r for r in rows)
-    assert "| 0.03 (6/8) |" in rows[0] and "| 0.22 (8/8) |" in rows[1]  # fall-back shares
+    assert len(rows) == 2 and all("| 10 | 1,000,000 |" in r and "| 500 |" in r for r in rows)
+    assert "| 0.03 (7/10) |" in rows[0] and "| 0.18 (9/10) |" in rows[1]  # fall-back shares
     # C6 on InvertedPendulum (point estimates): P(Beta > Gaussian), the frames ratio and
     # P(Beta falls back less), the last of which the rule reads.
     row = next(x for x in out.splitlines() if x.startswith("| inverted_pendulum | — |"))
-    assert "| 0.62 [" in row and "| 1.17 [" in row and row.split(" | ")[-1].startswith("0.81 [")
+    assert "| 0.60 [" in row and "| 1.11 [" in row and row.split(" | ")[-1].startswith("0.72 [")
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
