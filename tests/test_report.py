@@ -334,11 +334,15 @@ def test_the_committed_acer_reruns_give_the_claims_row(tmp_path, capsys):
     # P(Beta falls back less), the last of which the rule reads.
     row = next(x for x in out.splitlines() if x.startswith("| inverted_pendulum | — |"))
     assert "| 0.60 [" in row and "| 1.11 [" in row and row.split(" | ")[-1].startswith("0.72 [")
-    # InvertedDoublePendulum so far: Beta seeds 0-7, the Gaussian's 0-8.
+    # InvertedDoublePendulum, 10 seeds each: neither better nor less stable either, so C6 is not
+    # supported whatever Humanoid shows.
     rows = [r for r in out.splitlines() if r.startswith("| inverted_double_pendulum | dist=")]
-    assert [r.split(" | ")[2] for r in rows] == ["8", "9"] and "(8/8 reach it)" in rows[0]
+    assert len(rows) == 2 and all(
+        "| 10 | 1,000,000 |" in r and "(10/10 reach it)" in r for r in rows
+    )
+    assert "| 0.04 (3/10) |" in rows[0] and "| 0.02 (4/10) |" in rows[1]
     row = next(x for x in out.splitlines() if x.startswith("| inverted_double_pendulum | — |"))
-    assert "| 0.67 [" in row and "| 0.81 [" in row and row.split(" | ")[-1].startswith("0.58 [")
+    assert "| 0.66 [" in row and "| 0.74 [" in row and row.split(" | ")[-1].startswith("0.52 [")
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
