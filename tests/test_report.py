@@ -343,6 +343,11 @@ def test_the_committed_acer_reruns_give_the_claims_row(tmp_path, capsys):
     assert "| 0.04 (3/10) |" in rows[0] and "| 0.02 (4/10) |" in rows[1]
     row = next(x for x in out.splitlines() if x.startswith("| inverted_double_pendulum | — |"))
     assert "| 0.66 [" in row and "| 0.74 [" in row and row.split(" | ")[-1].startswith("0.52 [")
+    # Humanoid so far (Beta seeds 0-1, the Gaussian's 0-2): means, no IQM and no interval.
+    rows = [r for r in out.splitlines() if r.startswith("| humanoid | dist=")]
+    assert [r.split(" | ")[2] for r in rows] == ["2", "3"] and all("| — (n = " in r for r in rows)
+    row = next(x for x in out.splitlines() if x.startswith("| humanoid | — |"))
+    assert "| 0.67 (n = 2, 3: no interval) |" in row
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
