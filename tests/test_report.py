@@ -326,27 +326,34 @@ def test_the_committed_atv_reruns_give_the_claims_rows(tmp_path, capsys):
 
 def test_the_committed_acer_reruns_give_the_claims_row(tmp_path, capsys):
     committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_2_acer_curves.csv"
-    out = _table(capsys, committed, "--out", tmp_path)
-    rows = [r for r in out.splitlines() if r.startswith("| inverted_pendulum | dist=")]
+    lines = _table(capsys, committed, "--out", tmp_path).splitlines()
+
+    def groups(env: str) -> list[str]:  # the env's rows of the main table, Beta's first
+        return [r for r in lines if r.startswith(f"| {env} | dist=")]
+
+    def versus(env: str) -> str:  # the env's row of the Beta-against-Gaussian table
+        return next(r for r in lines if r.startswith(f"| {env} | — |"))
+
+    rows = groups("inverted_pendulum")
     assert len(rows) == 2 and all("| 10 | 1,000,000 |" in r and "| 500 |" in r for r in rows)
     assert "| 0.03 (7/10) |" in rows[0] and "| 0.18 (9/10) |" in rows[1]  # fall-back shares
     # C6 on InvertedPendulum (point estimates): P(Beta > Gaussian), the frames ratio and
     # P(Beta falls back less), the last of which the rule reads.
-    row = next(x for x in out.splitlines() if x.startswith("| inverted_pendulum | — |"))
+    row = versus("inverted_pendulum")
     assert "| 0.60 [" in row and "| 1.11 [" in row and row.split(" | ")[-1].startswith("0.72 [")
     # InvertedDoublePendulum, 10 seeds each: neither better nor less stable either, so C6 is not
     # supported whatever Humanoid shows.
-    rows = [r for r in out.splitlines() if r.startswith("| inverted_double_pendulum | dist=")]
+    rows = groups("inverted_double_pendulum")
     assert len(rows) == 2 and all(
         "| 10 | 1,000,000 |" in r and "(10/10 reach it)" in r for r in rows
     )
     assert "| 0.04 (3/10) |" in rows[0] and "| 0.02 (4/10) |" in rows[1]
-    row = next(x for x in out.splitlines() if x.startswith("| inverted_double_pendulum | — |"))
+    row = versus("inverted_double_pendulum")
     assert "| 0.66 [" in row and "| 0.74 [" in row and row.split(" | ")[-1].startswith("0.52 [")
     # Humanoid so far (Beta seeds 0-1, the Gaussian's 0-2): means, no IQM and no interval.
-    rows = [r for r in out.splitlines() if r.startswith("| humanoid | dist=")]
+    rows = groups("humanoid")
     assert [r.split(" | ")[2] for r in rows] == ["2", "3"] and all("| — (n = " in r for r in rows)
-    row = next(x for x in out.splitlines() if x.startswith("| humanoid | — |"))
+    row = versus("humanoid")
     assert "| 0.67 (n = 2, 3: no interval) |" in row
 
 
