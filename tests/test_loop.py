@@ -3,6 +3,8 @@ the episode statistics and the KL fallback every algorithm shares."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -66,7 +68,9 @@ def test_resume_continues_the_schedule_and_a_finished_run_does_nothing(tmp_path)
     assert resumed["frames"] == 24
     assert [f for f, _ in read_metrics(tmp_path / "b")["train/frames"]] == [20, 24]
     again = train(compose_config(*base, "total_frames=16", f"resume={ckpt}"), tmp_path / "c")
-    assert again["frames"] == 16 and again["final_return"] != again["final_return"]  # NaN
+    # A finished run resumed trains nothing and returns the evaluation its checkpoint holds.
+    assert again["frames"] == 16 and again["final_return"] == first["final_return"]
+    assert math.isfinite(first["final_return"])
 
 
 @pytest.mark.parametrize(

@@ -231,8 +231,8 @@ def run(
     """Train ``algo`` to ``total_frames`` (from the loaded checkpoint ``resume``, if given).
 
     Returns:
-        ``final_return`` (the last evaluation; NaN when nothing was left to train) and
-        ``frames``.
+        ``final_return`` (the last evaluation; for a finished run resumed, the one its checkpoint
+        holds, NaN in checkpoints written before it was saved) and ``frames``.
     """
     seed, total, per_batch = int(cfg.seed), int(cfg.total_frames), int(algo.frames_per_batch)
     frames, iteration = 0, 0
@@ -244,16 +244,16 @@ def run(
         for name in algo.counters:
             setattr(algo, name, restored[name])
     iterations = max(0, math.ceil((total - frames) / per_batch))
-    if iterations == 0:
+    if iterations == 0:  # e.g. a finished sweep resumed: its result is the last evaluation
         algo.close()
-        return {"final_return": float("nan"), "frames": frames}
+        return {"final_return": float(resume.get("last_eval", math.nan)), "frames": frames}
     algo.checkpoint_path = ckpt_path = run_dir / "checkpoints" / LAST
 
     def counters() -> dict[str, int]:
         return {name: int(getattr(algo, name)) for name in algo.counters}
 
     def checkpoint() -> None:
-        extra = {"logger": logger.state_dict(), **algo.extra_state()}
+        extra = {"logger": logger.state_dict(), "last_eval": last_eval, **algo.extra_state()}
         values = {"frames": frames, "iteration": iteration, **counters()}
         save_training(
             ckpt_path, cfg, algo.loss, algo.optimizers, values, int(cfg.checkpoint.keep), extra
@@ -274,7 +274,7 @@ def run(
     bounds = (space.low, space.high)
     progress = Progress(total)
     progress.update(frames)
-    last_eval = float("nan")
+    last_eval = float(resume.get("last_eval", math.nan)) if resume else math.nan
     if frames == 0:  # the untrained policy: the curves' start
         last_eval = evaluate(eval_env, algo.actor, horizon)
         logger.log({"eval/return": last_eval}, 0)
