@@ -350,11 +350,12 @@ def test_the_committed_acer_reruns_give_the_claims_row(tmp_path, capsys):
     assert "| 0.04 (3/10) |" in rows[0] and "| 0.02 (4/10) |" in rows[1]
     row = versus("inverted_double_pendulum")
     assert "| 0.66 [" in row and "| 0.74 [" in row and row.split(" | ")[-1].startswith("0.52 [")
-    # Humanoid so far (Beta seeds 0-1, the Gaussian's 0-2): means, no IQM and no interval.
+    # Humanoid, 5 seeds each (the preset's minimum): IQMs with intervals, no run falls back.
     rows = groups("humanoid")
-    assert [r.split(" | ")[2] for r in rows] == ["2", "3"] and all("| — (n = " in r for r in rows)
+    assert len(rows) == 2 and all("| 5 | 1,000,000 |" in r and "| 0.00 (0/5) |" in r for r in rows)
+    assert "| 830.5 [" in rows[0] and "| 737.0 [" in rows[1]
     row = versus("humanoid")
-    assert "| 0.67 (n = 2, 3: no interval) |" in row
+    assert "| 0.68 [0.32, 1.00] |" in row and "| 0.89 [" in row
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
