@@ -235,7 +235,7 @@ def run(
         holds, NaN in checkpoints written before it was saved) and ``frames``.
     """
     seed, total, per_batch = int(cfg.seed), int(cfg.total_frames), int(algo.frames_per_batch)
-    frames, iteration = 0, 0
+    frames, iteration, last_eval = 0, 0, math.nan
     if resume is not None:
         names = ("frames", "iteration", *algo.counters)
         restored = restore_training(resume, algo.loss, algo.optimizers, names)
@@ -243,10 +243,11 @@ def run(
         frames, iteration = restored["frames"], restored["iteration"]
         for name in algo.counters:
             setattr(algo, name, restored[name])
+        last_eval = float(resume.get("last_eval", math.nan))  # absent in older checkpoints
     iterations = max(0, math.ceil((total - frames) / per_batch))
     if iterations == 0:  # e.g. a finished sweep resumed: its result is the last evaluation
         algo.close()
-        return {"final_return": float(resume.get("last_eval", math.nan)), "frames": frames}
+        return {"final_return": last_eval, "frames": frames}
     algo.checkpoint_path = ckpt_path = run_dir / "checkpoints" / LAST
 
     def counters() -> dict[str, int]:
@@ -274,7 +275,6 @@ def run(
     bounds = (space.low, space.high)
     progress = Progress(total)
     progress.update(frames)
-    last_eval = float(resume.get("last_eval", math.nan)) if resume else math.nan
     if frames == 0:  # the untrained policy: the curves' start
         last_eval = evaluate(eval_env, algo.actor, horizon)
         logger.log({"eval/return": last_eval}, 0)
