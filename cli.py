@@ -8,8 +8,10 @@ Usage::
     beta-rl --cfg job                         # print the composed config
     beta-rl --help                            # the groups, the config and more examples
 
-User errors (a bad value, an unknown option) print one line and exit with code 2; a run that
-diverges (a NaN or inf in a loss, gradient or parameter) stops with one line and exit code 3. Ctrl-C
+User errors (a bad value, an unknown option, a run directory another run holds) print one line and
+exit with code 2; a run that diverges (a NaN or inf in a loss, gradient or parameter) stops with
+one line and exit code 3; a full disk (a checkpoint or metrics write fails with ENOSPC or EDQUOT)
+stops a run with one line and exit code 4, its previous checkpoint intact. Ctrl-C
 (SIGINT) or SIGTERM stops a run at the end of its iteration, with a checkpoint there, one line
 (``beta-rl: stopped by SIGTERM at 123,456 frames; resume with resume=auto hydra.run.dir=...``) and
 exit code 130 or 143; a second Ctrl-C stops at once (exit code 130). In a multirun,
@@ -51,7 +53,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, InterpolationResolutionError
 
-from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
+from beta_rl.errors import ConfigError, DiskFull, RunDirLocked, Stopped, TrainingDiverged
 
 CONFIG_PACKAGE = "beta_rl.conf"
 # What Hydra raises for bad command-line input; anything else from Hydra is a bug and raises.
@@ -118,10 +120,26 @@ class Preflight(Callback):
         ``multirun.yaml`` into the sweep directory; :func:`main` removes a directory this launch
         created there if composition fails (each job's values are checked as it starts)."""
         global _NEW_SWEEP_DIR
-        new = Path(config.hydra.sweep.dir).absolute()
+        sweep = Path(config.hydra.sweep.dir).absolute()
+        new = sweep
         while not new.parent.exists():
             new = new.parent
         _NEW_SWEEP_DIR = None if new.exists() else new
+        # One launch per sweep directory, checked before Hydra writes multirun.yaml: a second
+        # launch stops here, and one into a finished sweep's folder must say resume=auto.
+        from beta_rl import runlock
+
+        try:
+            runlock.acquire(sweep)
+        except ConfigError as err:
+            _fail(str(err).replace("hydra.run.dir=", "hydra.sweep.dir=", 1))
+        if (sweep / "multirun.yaml").exists() and OmegaConf.select(config, "resume") != "auto":
+            runlock.release(sweep)
+            _fail(
+                f"hydra.sweep.dir={sweep}: already holds a sweep (multirun.yaml); allowed: "
+                "resume=auto to continue its jobs, or another directory"
+            )
+        runlock.announce(sweep)
 
 
 class FailedJobs(Callback):
@@ -160,10 +178,23 @@ def run(cfg: DictConfig) -> float:
         cfg.logger.group = Path(HydraConfig.get().sweep.dir).name  # a sweep is one wandb group
     try:
         summary = train(cfg, HydraConfig.get().runtime.output_dir)
+    except RunDirLocked as err:  # another run's directory: write nothing into it
+        if not multirun:
+            _fail(str(err))
+        print(f"beta-rl: job failed: {err}; the sweep goes on", file=sys.stderr)
+        _FAILED_JOBS.append(" ".join(HydraConfig.get().overrides.task))
+        return float("nan")
     except ConfigError as err:
         if not multirun:
             _fail(str(err))
         _job_failed(err)
+        return float("nan")
+    except DiskFull as err:
+        print(f"beta-rl: error: {err}", file=sys.stderr)
+        if not multirun:
+            sys.exit(DiskFull.exit_code)
+        with contextlib.suppress(OSError):  # the FAILED file needs space too
+            _job_failed(err)
         return float("nan")
     except Stopped as err:
         print(f"beta-rl: {err}", file=sys.stderr)
@@ -221,7 +252,7 @@ def _remove_new_sweep_dir() -> None:
     it holds is Hydra's ``multirun.yaml`` (a sweep that failed to compose ran no job)."""
     new = getattr(sys.modules.get("cli"), "_NEW_SWEEP_DIR", _NEW_SWEEP_DIR)
     if new is not None and new.is_dir():
-        files = [p for p in new.rglob("*") if not p.is_dir()]
+        files = [p for p in new.rglob("*") if not p.is_dir() and p.name != ".lock"]
         if [p.name for p in files] == ["multirun.yaml"]:
             shutil.rmtree(new)
 

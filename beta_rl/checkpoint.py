@@ -1,15 +1,25 @@
-"""Checkpoints: atomic writes, validated reads.
+"""Checkpoints: atomic writes, safe and validated reads.
 
 A checkpoint is one ``torch.save`` file holding a dict with ``format`` = :data:`FORMAT`, the run's
-config, the loss module's state (networks and observation statistics), optimizer states, RNG
-states and counters. It is written to a temporary file, flushed to disk and renamed over the old
-one, so a run killed mid-write leaves the previous checkpoint intact.
+config (a plain dict), the loss module's state (networks and observation statistics), optimizer
+states, RNG states (tensors and plain numbers) and counters. It is written to a temporary file,
+flushed to disk and renamed over the old one, so a run killed mid-write leaves the previous
+checkpoint intact.
+
+Every read is ``torch.load(..., weights_only=True)``: a file that carries a pickled callable (a
+crafted "checkpoint" whose unpickling would run code) is refused before anything in it runs.
+Checkpoints written before the RNG states were stored as plain data hold numpy's legacy state
+array; only numpy's array reconstruction is allowed for them, nothing callable.
 """
 
 from __future__ import annotations
 
+import errno
 import os
+import pickle
 import random
+import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -17,13 +27,14 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from beta_rl.errors import ConfigError
+from beta_rl.errors import ConfigError, DiskFull
 
 __all__ = [
     "FORMAT",
     "RESUMABLE_CHANGES",
     "check_resumable",
     "load_checkpoint",
+    "load_newest",
     "restore_training",
     "rng_state",
     "save_checkpoint",
@@ -36,48 +47,189 @@ LAST = "last.pt"  # the newest checkpoint of a run: checkpoints/last.pt
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    """Write ``state`` to ``path`` atomically (temporary file, fsync, rename)."""
+    """Write ``state`` to ``path`` atomically (temporary file, fsync, rename).
+
+    Raises:
+        DiskFull: the disk (or the quota) is full; the temporary file is removed and whatever
+            ``path`` held before is left as it was.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save({"format": FORMAT, **state}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save({"format": FORMAT, **state}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        tmp.unlink(missing_ok=True)
+        if is_disk_full(err):
+            raise DiskFull(
+                f"no space left on the disk to write the checkpoint {path}; the previous one is "
+                "intact: free some space, then resume=auto continues"
+            ) from None
+        raise
     return path
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`; a missing, truncated or foreign file
-    raises a one-line ``ConfigError``."""
+def is_disk_full(err: BaseException) -> bool:
+    """Whether ``err`` (or the error it wraps: torch's writer raises ``RuntimeError``) is a full
+    disk or quota."""
+    while err is not None:
+        if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if isinstance(err, RuntimeError) and "No space left on device" in str(err):
+            return True
+        err = err.__cause__ or err.__context__  # type: ignore[assignment]
+    return False
+
+
+def _numpy_array_globals() -> list[Any]:
+    """What ``np.random.get_state()``'s legacy tuple needs to unpickle: numpy's array
+    reconstruction and dtypes (data, nothing callable beyond building an array), under the module
+    names numpy 1 and numpy 2 write."""
+    core = getattr(np, "_core", None) or np.core
+    reconstruct = core.multiarray._reconstruct
+    return [
+        (reconstruct, "numpy.core.multiarray._reconstruct"),
+        (reconstruct, "numpy._core.multiarray._reconstruct"),
+        np.ndarray,
+        np.dtype,
+        type(np.dtype(np.uint32)),
+    ]
+
+
+_LEGACY_GLOBALS = {
+    "numpy.ndarray",
+    "numpy.dtype",
+    "numpy.core.multiarray._reconstruct",
+    "numpy._core.multiarray._reconstruct",
+    "numpy.dtypes.UInt32DType",
+}
+
+
+def safe_load(path: str | Path, what: str = "resume") -> Any:
+    """``torch.load(path, weights_only=True)`` onto the CPU, with one-line errors.
+
+    A file that needs a global beyond tensors and plain containers (a pickled callable) is
+    refused without running it; checkpoints of the earlier RNG format get numpy's array
+    reconstruction only (:func:`_numpy_array_globals`).
+
+    Raises:
+        ConfigError: ``{what}={path}: ...``, naming what is wrong and what is allowed.
+    """
+    try:
+        unsafe = set(torch.serialization.get_unsafe_globals_in_checkpoint(path))
+    except Exception:  # not a zip file: truncated, or not a torch file (read below says which)
+        unsafe = set()
+    refused = sorted(unsafe - _LEGACY_GLOBALS)
+    if refused:
+        raise ConfigError(
+            f"{what}={path}: refused: the file carries pickled code or objects "
+            f"({', '.join(refused[:3])}), which beta-rl never loads; allowed: a checkpoint "
+            "that beta-rl wrote (tensors, numbers, strings, lists, dicts)"
+        )
+    try:
+        with (
+            warnings.catch_warnings(),
+            torch.serialization.safe_globals(_numpy_array_globals() if unsafe else []),
+        ):
+            warnings.simplefilter("ignore")  # "Detected pickle protocol 4" on a plain pickle
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:  # a plain pickle (not a torch zip) with a global
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
+        raise ConfigError(
+            f"{what}={path}: refused: the file carries pickled code or objects "
+            f"({found.group(1) if found else 'a pickle torch.load refuses'}), which beta-rl never loads; "
+            "allowed: a checkpoint that beta-rl wrote"
+        ) from None
+    except Exception as err:  # truncated, or not a torch file
+        raise ConfigError(
+            f"{what}={path}: not a readable checkpoint ({type(err).__name__})"
+        ) from None
+
+
+def load_checkpoint(path: str | Path, what: str = "resume") -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint` (:func:`safe_load`); a missing,
+    truncated, foreign or code-carrying file raises a one-line ``ConfigError`` whose message
+    starts with ``{what}={path}``."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"resume={path}: no such checkpoint file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # truncated or not a torch file
-        raise ConfigError(
-            f"resume={path}: not a readable checkpoint ({type(err).__name__})"
-        ) from None
+        raise ConfigError(f"{what}={path}: no such checkpoint file")
+    state = safe_load(path, what)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise ConfigError(f"resume={path}: not a beta-rl checkpoint (expected format {FORMAT})")
+        raise ConfigError(f"{what}={path}: not a beta-rl checkpoint (expected format {FORMAT})")
     state["path"] = str(path)
     return state
 
 
+def checkpoint_files(folder: str | Path) -> list[Path]:
+    """A run's checkpoints in the order ``resume=auto`` tries them: ``last.pt``, then the
+    numbered ``frames_<N>.pt`` newest first."""
+    folder = Path(folder)
+    numbered = sorted(folder.glob("frames_*.pt"), reverse=True)
+    return [p for p in [folder / LAST, *numbered] if p.is_file()]
+
+
+def load_newest(folder: str | Path) -> tuple[dict[str, Any] | None, list[str]]:
+    """The newest readable checkpoint in ``folder`` (a run's ``checkpoints/``), trying
+    :func:`checkpoint_files` in order.
+
+    Returns:
+        The loaded checkpoint (``None`` when the folder holds none) and one ``name: reason`` per
+        file skipped before it.
+
+    Raises:
+        ConfigError: checkpoints exist but none is readable; a run never starts afresh over
+            them.
+    """
+    skipped: list[str] = []
+    for path in checkpoint_files(folder):
+        try:
+            return load_checkpoint(path, what="resume"), skipped
+        except ConfigError as err:
+            skipped.append(f"{path.name}: {str(err).split(': ', 1)[-1]}")
+    if skipped:
+        raise ConfigError(
+            f"resume=auto: no readable checkpoint in {folder} ({'; '.join(skipped)}); allowed: "
+            "resume=PATH to a good checkpoint, or another hydra.run.dir to start afresh"
+        )
+    return None, skipped
+
+
 def rng_state() -> dict[str, Any]:
+    """The torch, numpy and Python RNG states as tensors and plain numbers (loadable with
+    ``weights_only=True``)."""
+    numpy = np.random.get_state(legacy=False)
     return {
         "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
+        "numpy": {
+            "bit_generator": numpy["bit_generator"],
+            "key": torch.from_numpy(numpy["state"]["key"].astype(np.int64)),
+            "pos": int(numpy["state"]["pos"]),
+            "has_gauss": int(numpy["has_gauss"]),
+            "gauss": float(numpy["gauss"]),
+        },
         "python": random.getstate(),
     }
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore :func:`rng_state` (or the earlier format, numpy's legacy tuple)."""
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    numpy = state["numpy"]
+    if isinstance(numpy, dict):
+        key = np.asarray(numpy["key"].numpy() if torch.is_tensor(numpy["key"]) else numpy["key"])
+        numpy = {
+            "bit_generator": numpy["bit_generator"],
+            "state": {"key": key.astype(np.uint32), "pos": numpy["pos"]},
+            "has_gauss": numpy["has_gauss"],
+            "gauss": numpy["gauss"],
+        }
+    np.random.set_state(numpy)
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
 
 
 def save_training(

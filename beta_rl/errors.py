@@ -1,5 +1,6 @@
 """User-facing errors: the CLI prints them as one line and exits with code 2 (a bad value), 3 (a
-diverged run) or 128 + the signal (a run stopped by a signal, :class:`Stopped`)."""
+diverged run), 4 (a full disk, :class:`DiskFull`) or 128 + the signal (a run stopped by a signal,
+:class:`Stopped`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import contextlib
 import signal as _signal
 from pathlib import Path
 
-__all__ = ["ConfigError", "Stopped", "TrainingDiverged"]
+__all__ = ["ConfigError", "DiskFull", "RunDirLocked", "Stopped", "TrainingDiverged"]
 
 
 class ConfigError(ValueError):
@@ -15,6 +16,19 @@ class ConfigError(ValueError):
 
     The message names the value and what is allowed; ``cli.py`` prints it without a traceback.
     """
+
+
+class RunDirLocked(ConfigError):
+    """Another live process holds the run directory's lock (:mod:`beta_rl.runlock`): the message
+    names the holder (pid, host, start time); exit code 2, like any bad value."""
+
+
+class DiskFull(RuntimeError):
+    """A checkpoint or metrics write failed for lack of space (ENOSPC) or quota (EDQUOT). The
+    previous checkpoint is intact and ``resume=auto`` continues once space is free; ``cli.py``
+    prints the message as one line (exit code :attr:`exit_code`)."""
+
+    exit_code = 4
 
 
 class TrainingDiverged(RuntimeError):

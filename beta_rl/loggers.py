@@ -19,6 +19,8 @@ their rows beyond the checkpoint's frame count, so no step is logged twice.
 from __future__ import annotations
 
 import csv
+import errno
+import math
 import netrc
 import os
 import socket
@@ -30,7 +32,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import TensorboardLogger
 
-from beta_rl.errors import ConfigError
+from beta_rl.errors import ConfigError, DiskFull
 
 __all__ = ["LOGGERS", "RunLogger", "check_logger", "read_metrics", "run_tags"]
 
@@ -67,6 +69,7 @@ class RunLogger:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._start = time.time()
+        self._full = False  # a write failed for lack of space
         path = self.run_dir / CSV_NAME
         if resume_frames is not None and path.exists():
             _truncate_rows(path, resume_frames, header=True)
@@ -96,15 +99,28 @@ class RunLogger:
     def log(self, metrics: Mapping[str, float], frames: int) -> None:
         """Log scalars at the given frame count (the x-axis of every curve)."""
         wall = time.time() - self._start
-        for key, value in metrics.items():
-            value = float(value)
-            self._csv.writerow([frames, key, f"{value:.6g}", f"{wall:.2f}"])
-            if self.logger is not None:
-                self.logger.log_scalar(key, value, step=frames)
-        self._file.flush()
+        try:
+            for key, value in metrics.items():
+                value = float(value)
+                self._csv.writerow([frames, key, f"{value:.6g}", f"{wall:.2f}"])
+                if self.logger is not None:
+                    self.logger.log_scalar(key, value, step=frames)
+            self._file.flush()
+        except OSError as err:
+            if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                self._full = True
+                raise DiskFull(
+                    f"no space left on the disk to write the metrics in {self.run_dir}; the last "
+                    "checkpoint is intact: free some space, then resume=auto continues"
+                ) from None
+            raise
 
     def close(self) -> None:
-        self._file.close()
+        try:
+            self._file.close()
+        except OSError:  # a full disk: the rows it could not write are logged again on resume
+            if not self._full:
+                raise
         if self.backend == "wandb" and self.logger is not None:
             self.logger.experiment.finish()
 
@@ -233,12 +249,13 @@ def run_tags(config: DictConfig | None, extra=None) -> list[str]:
 
 
 def _truncate_rows(path: Path, frames: int, header: bool) -> None:
-    """Keep the rows of a CSV file whose first column (frames) is at most ``frames``, rewriting
-    it atomically."""
+    """Keep the rows of a CSV file whose first column (frames) is at most ``frames`` (``-1``:
+    none), rewriting it atomically. A row a killed or out-of-space write left incomplete is
+    dropped too."""
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
     head, body = (rows[:1], rows[1:]) if header else ([], rows)
-    kept = head + [r for r in body if r and int(float(r[0])) <= frames]
+    kept = head + [r for r in body if _row_frames(r, head[0] if head else None) <= frames]
     if len(kept) == len(rows):
         return
     tmp = path.with_name(path.name + ".tmp")
@@ -247,6 +264,22 @@ def _truncate_rows(path: Path, frames: int, header: bool) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _row_frames(row: list[str], header: list[str] | None) -> float:
+    """A row's frame count; ``inf`` (dropped) for a row that is incomplete: fewer fields than the
+    header names, or a number cut short (``metrics.csv``'s value and wall time; every field of
+    TorchRL's headerless ``step,value`` files)."""
+    try:
+        if header is None:
+            [float(v) for v in row]
+        elif len(row) != len(header):
+            return math.inf
+        else:
+            float(row[2]), float(row[3])
+        return int(float(row[0]))
+    except (ValueError, IndexError):
+        return math.inf
 
 
 def read_metrics(run_dir: str | os.PathLike[str]) -> dict[str, list[tuple[int, float]]]:

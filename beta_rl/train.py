@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import random
 import re
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -15,10 +16,11 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from beta_rl.checkpoint import LAST, check_resumable, load_checkpoint
+from beta_rl import runlock
+from beta_rl.checkpoint import check_resumable, load_checkpoint, load_newest
 from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
-from beta_rl.loggers import LOGGERS, RunLogger, check_logger
+from beta_rl.loggers import CSV_NAME, LOGGERS, RunLogger, check_logger
 from beta_rl.models import MODELS
 from beta_rl.policies import action_bounds, validate_dist
 from beta_rl.trainers import loop
@@ -75,43 +77,78 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def holds_a_run(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds what a run writes (metrics or checkpoints), not only Hydra's
+    ``.hydra/`` record or the lock."""
+    run_dir = Path(run_dir)
+    return (run_dir / CSV_NAME).is_file() or any((run_dir / "checkpoints").glob("*.pt"))
+
+
 def preflight(cfg: DictConfig, run_dir: str | Path | None = None) -> dict[str, Any] | None:
     """Every check a run can fail before it writes anything, so that bad input never costs data
     already in ``run_dir``: the config's values (:func:`validate`), the device, the logger
     (:func:`~beta_rl.loggers.check_logger`: wandb online needs an account and a network), the
-    checkpoint to resume from (``resume=PATH``, or ``resume=auto``: ``run_dir``'s newest, if any)
-    and whether it fits this config, and the environment (its id, its ``kwargs``, an ATV map
-    file, an action space the distribution fits).
+    run directory's lock (:mod:`beta_rl.runlock`: one run per directory, taken here and held
+    until the process exits or :func:`train` ends), the checkpoint to resume from
+    (``resume=PATH``; or ``resume=auto``: ``run_dir``'s newest readable one, if any, see
+    :func:`~beta_rl.checkpoint.load_newest`) and whether it fits this config, and the
+    environment (its id, its ``kwargs``, an ATV map file, an action space the distribution
+    fits). A fresh run (no ``resume``) into a directory that holds a run is refused: its rows
+    would mix with the old ones.
 
     Returns:
-        The loaded checkpoint to resume from, or ``None`` for a fresh start.
+        The loaded checkpoint to resume from, or ``None`` for a fresh start. With
+        ``resume=auto``, its ``"skipped"`` entry lists the newer files that were unreadable.
     """
     validate(cfg)
     resolve_device(cfg.device)
     check_logger(cfg.logger)
-    resume = cfg.get("resume")
-    if resume == "auto":
-        last = Path(run_dir) / "checkpoints" / LAST if run_dir is not None else None
-        resume = str(last) if last is not None and last.is_file() else None
-    state = None
-    if resume:
-        state = load_checkpoint(resume)
-        check_resumable(state, cfg)
-    env = make_env(cfg.env, num_envs=1)
+    created = runlock.acquire(run_dir) if run_dir is not None else False
     try:
-        action_bounds(env.action_spec_unbatched, cfg.dist.name)  # the dist fits the actions
-        algorithm_class(cfg).check_env(cfg, env)  # e.g. the model fits the observations
-    finally:
-        env.close()
+        state = _checkpoint_to_resume(cfg, run_dir)
+        env = make_env(cfg.env, num_envs=1)
+        try:
+            action_bounds(env.action_spec_unbatched, cfg.dist.name)  # the dist fits the actions
+            algorithm_class(cfg).check_env(cfg, env)  # e.g. the model fits the observations
+        finally:
+            env.close()
+        if not cfg.get("resume") and run_dir is not None and holds_a_run(run_dir):
+            raise ConfigError(
+                f"hydra.run.dir={run_dir}: already holds a run (metrics.csv or checkpoints); "
+                "allowed: resume=auto to continue it, or another directory"
+            )
+    except BaseException:
+        if run_dir is not None:  # bad input leaves nothing behind: not even the lock
+            runlock.release(run_dir)
+            if created:
+                shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    if run_dir is not None:
+        runlock.announce(run_dir)
+    return state
+
+
+def _checkpoint_to_resume(cfg: DictConfig, run_dir: str | Path | None) -> dict[str, Any] | None:
+    resume = cfg.get("resume")
+    state = None
+    if resume == "auto":
+        if run_dir is not None:
+            state, skipped = load_newest(Path(run_dir) / "checkpoints")
+            if state is not None:
+                state["skipped"] = skipped
+    elif resume:
+        state = load_checkpoint(resume)
+    if state is not None:
+        check_resumable(state, cfg)
     return state
 
 
 def _requeued(run_dir: Path) -> bool:
     """Whether this is a SLURM job that was requeued (preempted, ``scontrol requeue``, or
-    requeued by submitit at its time limit) after its first start wrote ``run_dir``'s
-    checkpoint: ``SLURM_RESTART_COUNT`` counts the restarts."""
+    requeued by submitit at its time limit) after its first start wrote into ``run_dir``:
+    ``SLURM_RESTART_COUNT`` counts the restarts."""
     restarts = os.environ.get("SLURM_RESTART_COUNT", "")
-    return restarts.isdigit() and int(restarts) > 0 and (run_dir / "checkpoints" / LAST).is_file()
+    return restarts.isdigit() and int(restarts) > 0 and holds_a_run(run_dir)
 
 
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
@@ -125,19 +162,30 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     if _requeued(run_dir):  # a requeued SLURM job continues from its own last checkpoint
         cfg.resume = "auto"
     auto = cfg.get("resume") == "auto"
-    state = preflight(cfg, run_dir)
+    try:
+        state = preflight(cfg, run_dir)
+        return _train(cfg, run_dir, state, auto)
+    finally:
+        runlock.release(run_dir)
+
+
+def _train(cfg: DictConfig, run_dir: Path, state: dict[str, Any] | None, auto: bool):
     device = resolve_device(cfg.device)
     seed_everything(int(cfg.seed))
     name = f"{cfg.algo.name}-{cfg.dist.name}-{cfg.env.name}-s{cfg.seed}"
-    if auto:  # the run directory's newest checkpoint, if there is one
+    resume_frames = int(state.get("frames", 0)) if state else None
+    if auto:  # the run directory's newest readable checkpoint, if there is one
         cfg.resume = state["path"] if state else None
+        skipped = "".join(f"; skipped {s}" for s in state.get("skipped", [])) if state else ""
         print(
-            f"beta-rl: resume=auto: continuing from {cfg.resume}"
+            f"beta-rl: resume=auto: continuing from {cfg.resume} ({resume_frames:,} frames)"
+            f"{skipped}"
             if state
             else f"beta-rl: resume=auto: no checkpoint in {run_dir}, starting afresh",
             file=sys.stderr,
         )
-    resume_frames = int(state.get("frames", 0)) if state else None
+        if state is None and holds_a_run(run_dir):
+            resume_frames = -1  # rows logged before the first checkpoint: the fresh run redoes them
     logger = RunLogger(
         cfg.logger,
         run_dir,
