@@ -324,3 +324,26 @@ def test_metrics_on_a_full_disk_stop_with_one_error_and_a_cut_row_is_dropped(tmp
     assert all(len(r.split(",")) == 4 for r in rows)  # the half-written row is gone
     series = _strictly_increasing(folder)
     assert series["train/frames"][-1][0] <= reached - 10
+
+
+@pytest.mark.slow  # two whole processes side by side: make test-all
+def test_two_commands_started_together_one_trains_the_other_exits_2(tmp_path):
+    from tests.conftest import beta_rl_command
+
+    run = tmp_path / "run"
+    args = [*TINY, "total_frames=2000", "resume=auto", f"hydra.run.dir={run}"]
+    env = {**os.environ, "WANDB_MODE": "offline", "MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1"}
+    procs = [
+        subprocess.Popen(
+            [*beta_rl_command(), *args], cwd=tmp_path, env=env, text=True, stderr=subprocess.PIPE
+        )
+        for _ in range(2)
+    ]
+    results = [(p.wait(timeout=600), p.stderr.read()) for p in procs]
+    codes = sorted(code for code, _ in results)
+    assert codes == [0, 2], results
+    err = next(e for code, e in results if code == 2)
+    lines = [line for line in err.splitlines() if line.strip() and "frames/s" not in line]
+    assert len(lines) == 1 and "in use by pid" in lines[0], err
+    series = _strictly_increasing(run)
+    assert [f for f, _ in series["train/frames"]] == list(range(4, 2001, 4))
