@@ -19,7 +19,7 @@ MARKER = "<!-- conf-reference -->"
 ORDER = ["algo", "dist", "env", "model", "logger", "experiment", "tuned", "algo_env", "algo_dist"]
 SKIP = {"hydra/help"}  # the text of `beta-rl --help`, not configuration
 
-_KEY = re.compile(r"^(?P<indent> *)(?P<key>[A-Za-z_][\w.@/-]*):(?P<rest>.*)$")
+_KEY = re.compile(r"^(?P<indent> *)(?P<key>[+~]?[A-Za-z_][\w.@/-]*):(?P<rest>.*)$")
 _ITEM = re.compile(r"^(?P<indent> *)- (?P<item>.*)$")
 
 
