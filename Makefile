@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # Extra arguments for `make run`, e.g. `make run ARGS="dist=gaussian env=mountaincar"`.
 ARGS   ?=
 
-.PHONY: install install-dev install-cluster run test test-all test-cluster lint format clean
+.PHONY: install install-dev install-cluster run test test-all test-cluster lint format clean docs
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -47,6 +47,15 @@ test-cluster: install-dev install-cluster
 	tests/cluster/slurm-up.sh
 	$(BIN)/python -m pytest -q -m slurm tests/test_slurm.py; status=$$?; \
 		tests/cluster/slurm-down.sh; exit $$status
+
+# The documentation site (mkdocs.yml, docs/) into build/site; --strict: a warning fails the build.
+# NO_MKDOCS_2_WARNING: Material for MkDocs prints a notice about MkDocs 2 on every build otherwise.
+$(VENV)/.installed-docs: $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet -e ".[docs]"
+	touch $@
+
+docs: $(VENV)/.installed-docs
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 lint: install-dev
 	$(BIN)/ruff check .
