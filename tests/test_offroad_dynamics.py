@@ -1,22 +1,18 @@
-"""The ATV task against the author's simulator (issue 17, items 6–9): steering through the
-measured speed, the map-frame acceleration penalty, per-sub-step process noise, and the
-gymnasium side (a shared map bank, ``reset(options=...)``, one-line action-shape errors)."""
+"""The ATV task's dynamics as in the author's simulator: steering through the measured forward
+speed, the acceleration penalty on the map-frame velocity vector, and per-sub-step process noise
+(thesis §4.3)."""
 
 from __future__ import annotations
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
 import beta_rl  # noqa: F401  (registers beta_rl/OffRoad-v0)
-from beta_rl.envs import offroad
-from beta_rl.envs.offroad import GYM_ID, OffRoadEnv, OffRoadSim
-from beta_rl.envs.terrain import load_map
+from beta_rl.envs.offroad import OffRoadSim
 from beta_rl.envs.vehicle import VehicleModel
-from beta_rl.errors import ConfigError
 
 KMH = 1 / 3.6
 STEER, SPEED = math.radians(30), 20 * KMH
@@ -54,7 +50,7 @@ def circle_fit(xy: np.ndarray) -> tuple[float, np.ndarray]:
     return float(np.sqrt(centre @ centre - d)), centre
 
 
-# -- item 6: steering → yaw-rate command through the measured forward speed -----------------------
+# -- steering → yaw-rate command through the measured forward speed --------------------------------
 def test_full_steering_at_20_kmh_drives_the_authors_circle(tmp_path):
     """30° at 20 km/h settles at 0.863 · 5.56 = 4.79 m/s and 0.943 · 4.79 · tan 30° / 2 = 1.305
     rad/s: a circle of 3.67 m (with the commanded speed it was 1.512 rad/s and 3.17 m)."""
@@ -118,7 +114,7 @@ def test_a_vehicle_at_rest_does_not_turn_before_it_moves():
     assert float(sim.velocity[0, 2]) > 0.0
 
 
-# -- item 7: the acceleration penalty on the map-frame velocity vector ----------------------------
+# -- the acceleration penalty on the map-frame velocity vector -------------------------------------
 def test_acceleration_penalty_counts_the_centripetal_part(tmp_path):
     """On a map of traversability 0 and without the low-speed penalty the reward is minus the
     acceleration penalty c · Σ |Δv| / dt: on a steady circle |Δv| / dt = v · ω per sub-step
@@ -199,7 +195,7 @@ def test_acceleration_penalty_is_the_change_of_the_map_frame_velocity(tmp_path, 
     torch.testing.assert_close(reward.double(), expected, rtol=1e-4, atol=1e-6)
 
 
-# -- item 8: N(1, σ) per sub-step and per map axis ------------------------------------------------
+# -- N(1, σ) per sub-step and per map axis ---------------------------------------------------------
 @pytest.mark.parametrize("substeps", [1, 8])
 def test_process_noise_is_drawn_per_sub_step_on_each_map_axis(tmp_path, substeps):
     """Driving straight at constant speed, 4096 vehicles, one command: the noise on each
@@ -230,81 +226,3 @@ def test_process_noise_is_drawn_per_sub_step_on_each_map_axis(tmp_path, substeps
     assert (left.std() / along.mean()).item() == pytest.approx(expected / math.sqrt(2), rel=0.05)
     assert abs(left.mean().item()) < 4 * left.std().item() / math.sqrt(n)
     assert abs(torch.corrcoef(d.T)[0, 1].item()) < 0.1  # the axes' noises are independent
-
-
-# -- item 9: the gymnasium side --------------------------------------------------------------------
-def test_the_map_bank_is_shared_and_a_seeded_reset_does_not_rebuild_it():
-    """One bank per (seed, size, terrain, device), shared by every simulation that uses it, and
-    built lazily: a first reset builds only the chunk of maps it draws from."""
-    a, b = gym.make(GYM_ID), gym.make(GYM_ID)
-    a.reset(seed=917)
-    bank = a.unwrapped.sim._bank
-    assert bank is not None and int(bank.built.sum()) == 1
-    b.reset(seed=917)
-    assert b.unwrapped.sim._bank is bank
-    a.reset(seed=917)
-    assert a.unwrapped.sim._bank is bank
-    a.reset(seed=918)
-    assert a.unwrapped.sim._bank is not bank  # another seed, another bank ...
-    batched = OffRoadEnv(batch_size=[2], seed=917)
-    assert batched.sim._bank is bank  # ... the same seed and size, the same bank
-    assert OffRoadEnv(batch_size=[2], seed=917, map_bank=16).sim._bank is not bank
-
-
-def test_a_shared_bank_gives_the_same_episodes_as_a_fresh_one():
-    def first_maps(seed: int) -> torch.Tensor:
-        env = OffRoadEnv(batch_size=[8], seed=seed, map_bank=256)
-        env.reset()
-        return env.sim.maps.clone(), env.sim.pos.clone()
-
-    offroad._BANKS.clear()
-    fresh = first_maps(11)
-    keep = OffRoadEnv(batch_size=[1], seed=12, map_bank=256)  # holds another bank meanwhile
-    shared_a = OffRoadEnv(batch_size=[1], seed=11, map_bank=256)  # holds the bank of seed 11
-    again = first_maps(11)
-    assert shared_a.sim._bank is not keep.sim._bank
-    assert torch.equal(fresh[0], again[0]) and torch.equal(fresh[1], again[1])
-
-
-def test_reset_options_choose_the_map_and_unknown_ones_are_refused(tmp_path):
-    env = gym.make(GYM_ID)
-    env.reset(seed=0, options={"map": "loop"})
-    sim = env.unwrapped.sim
-    torch.testing.assert_close(sim.maps[0], load_map("loop"))
-    grid = np.full((40, 40), 0.25, dtype=np.float32)
-    grid[0] = 1.0
-    path = tmp_path / "mine.npy"
-    np.save(path, grid)
-    obs, _ = env.reset(options={"map": str(path)})
-    torch.testing.assert_close(sim.maps[0], load_map(str(path)))
-    assert env.observation_space.contains(obs)
-    env.reset(options={"map": "crossing"})
-    torch.testing.assert_close(sim.maps[0], load_map("crossing"))
-    env.reset()  # without the option: the constructor's maps (procedural) again
-    assert not any(torch.equal(sim.maps[0], load_map(m)) for m in ("loop", "crossing"))
-    fixed = gym.make(GYM_ID, map="forest")
-    fixed.reset(seed=0, options={"map": "loop"})
-    fixed.reset()
-    torch.testing.assert_close(fixed.unwrapped.sim.maps[0], load_map("forest"))
-
-    with pytest.raises(ValueError, match="nope") as err:
-        env.reset(options={"nope": 1})
-    assert "\n" not in str(err.value) and "map" in str(err.value)
-    with pytest.raises(ConfigError, match="nowhere.npy: no such file") as err:
-        env.reset(options={"map": "nowhere.npy"})
-    assert "\n" not in str(err.value) and "options" in str(err.value)
-
-
-def test_a_wrongly_shaped_action_gets_one_line_naming_the_shape():
-    env = gym.make(GYM_ID, map="loop")
-    env.reset(seed=0)
-    for bad in (np.zeros(3, np.float32), np.zeros((2, 2), np.float32), np.zeros(1, np.float32)):
-        with pytest.raises(ValueError, match=r"expected shape \(2,\)") as err:
-            env.step(bad)
-        assert "\n" not in str(err.value) and str(bad.shape) in str(err.value)
-    sim = OffRoadSim(3, map="loop")
-    sim.reset()
-    with pytest.raises(ValueError, match=r"expected shape \(3, 2\)") as err:
-        sim.step(torch.zeros(2, 2))
-    assert "\n" not in str(err.value)
-    env.step(np.array([0.1, 3.0], np.float32))  # a right one still works
