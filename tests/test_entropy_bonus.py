@@ -61,8 +61,8 @@ def true_entropy_gradient(loss: TRPOLoss, net: nn.Linear, low: float, high: floa
 
 @pytest.mark.parametrize(("loc", "pre_sigma"), [(0.3, -1.0), (0.5, 0.0), (0.3, 1.0)])
 def test_trpo_entropy_bonus_of_tanh_normal_has_the_gradient_of_the_entropy(loc, pre_sigma):
-    """The reviewer measured −0.0009 against a true dH of +0.0253: the bonus was −log π of the
-    stored actions, whose gradient at θ_old is zero in expectation."""
+    """The bonus's gradient is dH (by quadrature), not that of −log π of the stored actions,
+    whose gradient at θ_old is zero in expectation."""
     loss, net, (low, high), td = tanh_normal_trpo(loc, pre_sigma, batch=20_000)
     truth = true_entropy_gradient(loss, net, low, high)
     (grad,) = torch.autograd.grad(-loss(td)["loss_objective"], net.bias)

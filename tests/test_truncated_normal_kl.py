@@ -115,7 +115,7 @@ def test_truncated_normal_kl_far_in_a_tail_and_at_extreme_parameters():
     q = TruncatedNormal(torch.tensor([[loc_q]]), torch.tensor([[scale_q]]), low=low, high=high)
     rate_p, rate_q = (-2 - loc_p) / scale_p**2, (-2 - loc_q) / scale_q**2
     limit = math.log(rate_p / rate_q) + rate_q / rate_p - 1
-    assert kl_divergence(p, q).item() == pytest.approx(limit, abs=1e-4)  # it was −92
+    assert kl_divergence(p, q).item() == pytest.approx(limit, abs=1e-4)  # not negative
 
     g = torch.Generator().manual_seed(0)
     raw = [(torch.rand(4096, 1, generator=g) * 12 - 6).requires_grad_() for _ in range(4)]
@@ -142,8 +142,8 @@ def trpo_kl_hessian(dist: str, batch: int, seed: int = 0) -> torch.Tensor:
 
 
 def test_trpo_kl_hessian_of_the_truncated_normal_is_positive_semidefinite():
-    """The reviewer saw a smallest eigenvalue of −0.13 to −0.17 at batch 256 with the sample
-    estimate; the analytic KL's Hessian at θ_old is the Fisher matrix."""
+    """A sample estimate of the KL gives an indefinite Hessian; the analytic KL's Hessian at
+    θ_old is the Fisher matrix."""
     eig = torch.linalg.eigvalsh(trpo_kl_hessian("truncated_normal", batch=64))
     assert eig.min().item() >= -1e-6, eig[:3]
     assert eig.max().item() > 1e-3
