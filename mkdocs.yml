@@ -103,3 +103,6 @@ nav:
 
 extra:
   generator: false   # no "Made with" footer link: no page links outside the repository
+
+extra_css:
+  - stylesheets/extra.css
