@@ -10,6 +10,7 @@ generates from ``conf/`` holds every key of every YAML file.
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 import shlex
 import subprocess
@@ -379,3 +380,21 @@ def test_every_key_of_the_overview_table_exists():
                 OmegaConf.select(cfg, key, default="<missing>") != "<missing>"
                 for cfg in configs[prefix]
             ), (cell, key)
+
+
+@pytest.mark.slow
+def test_the_site_builds_strict(tmp_path):
+    """``make docs``'s build, where the docs extra is installed: a warning fails it."""
+    pytest.importorskip("mkdocs")
+    pytest.importorskip("mkdocstrings")
+    result = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "WARNING" not in result.stderr, result.stderr[-3000:]
+    assert (tmp_path / "site" / "api" / "distributions.html").exists()
