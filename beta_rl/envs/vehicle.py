@@ -1,7 +1,7 @@
 """The off-road ATV's identified dynamics (thesis §4.3).
 
 A discrete-time linear model identified from a real ATV driven off-road, one step per 0.025 s
-sub-step (figures restated in ``shared/atv/VEHICLE_MODEL.md``):
+sub-step (the full specification, with its sources: the docs page ``docs/concepts/atv.md``):
 
     x[k+1] = A x[k] + B u[k],    y[k] = C x[k] + D u[k]
 

@@ -2,7 +2,7 @@
 #   beta-rl -m hydra/launcher=slurm hydra.launcher.partition=NAME +experiment=fig4_2_trpo
 # Any field of the plugin's submitit_slurm can be set the same way (account, qos, gres, setup,
 # additional_parameters, ...). Job logs and pickles go to <sweep dir>/.submitit/<job id>/.
-# Preemption, requeue and time limits: docs/slurm.md.
+# Preemption, requeue and time limits: docs/tutorials/slurm.md.
 defaults:
   - submitit_slurm
   - _self_
