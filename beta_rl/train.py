@@ -155,7 +155,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             result = loop.train(cfg, device, logger, run_dir, state, stop)
         finally:
             logger.close()
-    from beta_rl.report import plot_learning_curve
+    from beta_rl.report import plot_learning_curve, write_summary
 
     plot_learning_curve(run_dir, title=name)
-    return {**result, "wall_time": time.perf_counter() - start, "run_dir": str(run_dir)}
+    result = {**result, "wall_time": time.perf_counter() - start, "run_dir": str(run_dir)}
+    write_summary(run_dir, result)  # last: the mark that the run ended
+    return result

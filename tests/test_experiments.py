@@ -169,7 +169,8 @@ def test_tuning_table_picks_the_best_mean_final_return(main, tmp_path):
     # A setting that lacks a seed the others have (a run that did not finish) cannot win.
     for p in more.iterdir():
         if p.is_dir() and OmegaConf.load(p / ".hydra" / "config.yaml").algo.lr_actor == winner:
-            (p / "learning_curve.png").unlink()
+            (p / "summary.json").unlink()
+            (p / "learning_curve.png").unlink()  # also the marker of runs older than the summary
     table = tuning([csv, more])
     assert f"| **lr_actor={loser} lr_critic=1.0 normalize_advantage=False** | 100,101 |" in table
     assert f"| lr_actor={winner} lr_critic=1.0 normalize_advantage=False | 100 |" in table

@@ -377,7 +377,7 @@ def test_acer_and_trpo_run_end_to_end_on_atv(tmp_path):
         assert (run_dir / "checkpoints" / "last.pt").exists()
     assert (tmp_path / "acer" / "eval.gif").stat().st_size > 1000
     # The rollout picture of trained checkpoints (one row per run).
-    from beta_rl.report import atv_rollouts
+    from beta_rl.envs.offroad_rollouts import atv_rollouts
 
     out = atv_rollouts(
         [tmp_path / "acer", tmp_path / "trpo"], tmp_path / "rollouts.png", episodes=1

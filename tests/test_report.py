@@ -5,8 +5,10 @@ checked by hand and the whole file runs in seconds. A real sweep and its report 
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +26,12 @@ from beta_rl.report import (
     iqm,
     load_curves,
     main,
+    probability_of_improvement,
     report,
     report_table,
     summarize,
     tuning,
+    write_summary,
 )
 
 REPS = 300  # bootstrap replications in tests (the product's default is 2,000)
@@ -35,7 +39,7 @@ FRAMES = np.arange(0, 1100, 100)  # 11 evaluations, budget 1,000 frames
 
 
 def _job(sweep: Path, job: int, values, *, seed, dist="beta", env="pendulum", algo="ac", lr=None):
-    """One finished run: its overrides, config, metrics.csv and the learning_curve.png marker."""
+    """One finished run: its overrides, config, metrics.csv and its summary.json."""
     run = sweep / str(job)
     (run / ".hydra").mkdir(parents=True)
     overrides = [f"dist={dist}", f"seed={seed}"] + ([f"algo.lr_actor={lr}"] if lr else [])
@@ -55,7 +59,7 @@ def _job(sweep: Path, job: int, values, *, seed, dist="beta", env="pendulum", al
         f"{f},train/episode_return,{v - 1:.6g},0.0" for f, v in zip(FRAMES, values, strict=True)
     ]
     (run / "metrics.csv").write_text("\n".join(rows) + "\n")
-    (run / "learning_curve.png").write_bytes(b"")
+    write_summary(run, {"final_return": float(values[-1]), "frames": int(FRAMES[-1])})
     return run
 
 
@@ -262,9 +266,6 @@ def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
     assert f"| {np.mean(finals[2:8]):.1f} [" in rows[0]  # IQM of 10: the middle 6 (trim 2.5 → 2)
     mc = [r for r in out.splitlines() if r.startswith("| mountaincar | dist=")]
     assert len(mc) == 2 and all("| 10 | 200,000 |" in r and "| 80 |" in r for r in mc)
-    # The README's claims table, C1 and C2 (point estimates; the intervals need --reps 2000).
-    assert "| mountaincar | — | 1.00 [" in out and "| 6.42 [" in out.split("| mountaincar | — |")[1]
-    assert "| pendulum | — | 0.10 [" in out and "| 0.91 [" in out.split("| pendulum | — |")[1]
 
 
 @pytest.mark.slow  # ~20 s: composes the overrides of the 535 committed tuning runs
@@ -283,79 +284,62 @@ def test_the_committed_trpo_reruns_give_the_claims_row(tmp_path, capsys):
     out = _table(capsys, committed, "--out", tmp_path)
     rows = [r for r in out.splitlines() if r.startswith("| inverted_pendulum | dist=")]
     assert len(rows) == 2 and all("| 10 | 1,004,800 |" in r and "| 500 |" in r for r in rows)
-    # The README's claims table, C3 (point estimates).
-    assert "| inverted_pendulum | — | 0.55 [" in out
-    assert "| 1.00 [" in out.split("| inverted_pendulum | — |")[1].splitlines()[0]
-    # C4: InvertedDoublePendulum, 10 seeds per dist.
+    # InvertedDoublePendulum and Humanoid, 10 seeds per dist (the claims: tests/test_claims.py).
     rows = [r for r in out.splitlines() if r.startswith("| inverted_double_pendulum | dist=")]
     assert len(rows) == 2 and all("| 10 | 1,011,968 |" in r and "| 4670.5 |" in r for r in rows)
-    assert "| inverted_double_pendulum | — | 0.83 [" in out
-    assert "| 1.16 [" in out.split("| inverted_double_pendulum | — |")[1].splitlines()[0]
-    # C5: Humanoid, 10 seeds per dist (the Gaussian first to the preset's 287.9; Beta ends higher).
     rows = [r for r in out.splitlines() if r.startswith("| humanoid | dist=")]
     assert len(rows) == 2 and all("| 10 | 1,000,960 |" in r and "| 287.9 |" in r for r in rows)
-    assert "| humanoid | — | 0.97 [" in out
-    assert "| 2.00 [" in out.split("| humanoid | — |")[1].splitlines()[0]
 
 
-def test_the_committed_atv_reruns_give_the_claims_rows(tmp_path, capsys):
+def test_the_committed_atv_reruns_give_their_tables(tmp_path, capsys):
+    """The groups and pairs of both ATV tables (their numbers: test_the_committed_tables_are_
+    what_their_curves_give, and the claims, tests/test_claims.py)."""
     committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_3_curves.csv"
     out = _table(capsys, committed, "--panel", "replay_ratio", "--out", tmp_path)
     for r in ("0.25", "1", "4"):
         rows = [x for x in out.splitlines() if x.startswith(f"| replay_ratio={r} | dist=")]
         assert len(rows) == 2 and all("| 5 | 500,000 |" in x and "| 22.05 |" in x for x in rows)
-    assert "| all 3 | — | 0.32 [" in out
-    # C7 (point estimates): P(Beta > Gaussian) and the frames ratio, each in its ratio's row.
-    for r, poi, ratio in (("0.25", "0.48", "0.30"), ("1", "0.28", "0.41"), ("4", "0.20", "0.50")):
-        row = next(x for x in out.splitlines() if x.startswith(f"| replay_ratio={r} | — |"))
-        assert f"| {poi} [" in row and f"| {ratio} [" in row
-    # C8: each ratio against 0.25 within each distribution.
+        assert f"| replay_ratio={r} | — | " in out
+    assert "| all 3 | — | " in out
     out = _table(
         capsys, committed, "--panel", "dist", "--versus", "replay_ratio", "--out", tmp_path
     )
-    for dist, r, poi, ratio in (
-        ("beta", "1", "0.52", "0.81"),
-        ("gaussian", "1", "0.84", "0.59"),
-        ("beta", "4", "0.92", "0.43"),
-        ("gaussian", "4", "1.00", "0.26"),
-    ):
-        head = f"| dist={dist} | replay_ratio={r} vs replay_ratio=0.25 |"
-        row = next(x for x in out.splitlines() if x.startswith(head))
-        assert f"| {poi} [" in row and f"| {ratio} [" in row
+    for dist in ("beta", "gaussian"):
+        for r in ("1", "4"):
+            assert f"| dist={dist} | replay_ratio={r} vs replay_ratio=0.25 | " in out
 
 
-def test_the_committed_acer_reruns_give_the_claims_row(tmp_path, capsys):
+def test_the_committed_acer_reruns_give_their_table(tmp_path, capsys):
     committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_2_acer_curves.csv"
     lines = _table(capsys, committed, "--out", tmp_path).splitlines()
+    for env, n in (("inverted_pendulum", 10), ("inverted_double_pendulum", 10), ("humanoid", 5)):
+        rows = [r for r in lines if r.startswith(f"| {env} | dist=")]
+        assert len(rows) == 2 and all(f"| {n} | 1,000,000 |" in r for r in rows)
+        assert f"({n}/{n} reach it)" in rows[0]
+        assert sum(r.startswith(f"| {env} | — | ") for r in lines) == 1
 
-    def groups(env: str) -> list[str]:  # the env's rows of the main table, Beta's first
-        return [r for r in lines if r.startswith(f"| {env} | dist=")]
 
-    def versus(env: str) -> str:  # the env's row of the Beta-against-Gaussian table
-        return next(r for r in lines if r.startswith(f"| {env} | — |"))
-
-    rows = groups("inverted_pendulum")
-    assert len(rows) == 2 and all("| 10 | 1,000,000 |" in r and "| 500 |" in r for r in rows)
-    assert "| 0.03 (7/10) |" in rows[0] and "| 0.18 (9/10) |" in rows[1]  # fall-back shares
-    # C6 on InvertedPendulum (point estimates): P(Beta > Gaussian), the frames ratio and
-    # P(Beta falls back less), the last of which the rule reads.
-    row = versus("inverted_pendulum")
-    assert "| 0.60 [" in row and "| 1.11 [" in row and row.split(" | ")[-1].startswith("0.72 [")
-    # InvertedDoublePendulum, 10 seeds each: neither better nor less stable either, so C6 is not
-    # supported whatever Humanoid shows.
-    rows = groups("inverted_double_pendulum")
-    assert len(rows) == 2 and all(
-        "| 10 | 1,000,000 |" in r and "(10/10 reach it)" in r for r in rows
-    )
-    assert "| 0.04 (3/10) |" in rows[0] and "| 0.02 (4/10) |" in rows[1]
-    row = versus("inverted_double_pendulum")
-    assert "| 0.66 [" in row and "| 0.74 [" in row and row.split(" | ")[-1].startswith("0.52 [")
-    # Humanoid, 5 seeds each (the preset's minimum): IQMs with intervals, no run falls back.
-    rows = groups("humanoid")
-    assert len(rows) == 2 and all("| 5 | 1,000,000 |" in r and "| 0.00 (0/5) |" in r for r in rows)
-    assert "| 830.5 [" in rows[0] and "| 737.0 [" in rows[1]
-    row = versus("humanoid")
-    assert "| 0.68 [0.32, 1.00] |" in row and "| 0.89 [" in row
+@pytest.mark.slow  # ~40 s: every table at the committed 2,000 replications
+@pytest.mark.parametrize(
+    "name, panel, versus",
+    [
+        ("fig4_1", "env", "dist"),
+        ("fig4_2_trpo", "env", "dist"),
+        ("fig4_2_acer", "env", "dist"),
+        ("fig4_3", "replay_ratio", "dist"),
+        ("fig4_3", "dist", "replay_ratio"),
+    ],
+)
+def test_the_committed_tables_are_what_their_curves_give(name, panel, versus):
+    """docs/results/<preset>.md holds the report's tables of its curves, number for number."""
+    results = Path(__file__).parents[1] / "docs" / "results"
+    groups = defaultdict(list)
+    for c in csv_curves(results / f"{name}_curves.csv", panel):
+        groups[(c.panel, c.label)].append(c)
+    table = report_table([summarize(groups[k]) for k in sorted(groups)], panel, versus=versus)
+    blocks = table.split("\n\n")[:2]  # the groups' table and the pairs' (not the caption)
+    for block in blocks if versus == "dist" else blocks[1:]:  # C8's page: its pairs only
+        assert block in (results / f"{name}.md").read_text()
 
 
 def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
@@ -426,12 +410,41 @@ def test_tuning_table_of_a_synthetic_sweep(tmp_path):
 def test_iqm_and_bootstrap_interval():
     x = np.array([1.0, 2.0, 3.0, 4.0, 100.0, -50.0, 2.5, 3.5])
     assert iqm(x) == np.mean(np.sort(x)[2:6])  # the middle half
-    low, high = bootstrap_ci(x, samples=REPS)
+    low, high = bootstrap_ci(x, reps=REPS)
     assert low <= iqm(x) <= high and low < high
-    assert bootstrap_ci(x, samples=REPS) == (low, high)  # seeded
-    assert bootstrap_ci(np.full(5, 7.0), samples=REPS) == (7.0, 7.0)
+    assert bootstrap_ci(x, reps=REPS) == (low, high)  # seeded
+    assert bootstrap_ci(np.full(5, 7.0), reps=REPS) == (7.0, 7.0)
     state = np.random.get_state()[1].copy()
-    bootstrap_ci(x, samples=10)
+    bootstrap_ci(x, reps=10)
     assert (np.random.get_state()[1] == state).all()  # numpy's global generator left as it was
-    with pytest.raises(ValueError):
-        bootstrap_ci(x, level=0.9)
+
+
+def test_iqm_and_the_probability_of_improvement_are_rliables_bit_for_bit():
+    """The two statistics inside every bootstrap, computed without scipy's dispatch: equal to
+    rliable's ``aggregate_iqm`` and ``probability_of_improvement``, ties and several tasks
+    included."""
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 4, 5, 7, 10, 21):
+        for _ in range(10):
+            x = rng.normal(size=(n, 3))
+            y = np.round(rng.normal(size=(n + 2, 3)), 1)
+            x[: n // 2] = np.round(x[: n // 2], 1)  # ties with y
+            assert iqm(x) == metrics.aggregate_iqm(x)
+            assert probability_of_improvement(x, y) == metrics.probability_of_improvement(x, y)
+            assert probability_of_improvement(x, x) == 0.5
+
+
+def test_a_run_is_finished_by_its_summary_or_an_older_runs_learning_curve(tmp_path, capsys):
+    sweep = _sweep(tmp_path, seeds=1)
+    runs = sorted(p for p in sweep.iterdir())
+    summary = json.loads((runs[0] / "summary.json").read_text())
+    assert summary["frames"] == 1000 and summary["final"] == pytest.approx(
+        np.mean(load_curves(sweep)[0].values[-3:]), abs=1e-3
+    )
+    (runs[0] / "summary.json").unlink()  # unfinished: skipped
+    (runs[1] / "summary.json").unlink()
+    (runs[1] / "learning_curve.png").write_bytes(b"")  # a run older than the summary
+    assert [c.dist for c in load_curves(sweep)] == ["gaussian"]
+    assert f"skipping unfinished run {runs[0]}" in capsys.readouterr().err

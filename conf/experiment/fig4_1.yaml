@@ -24,6 +24,21 @@ experiment:
   thresholds:
     pendulum: -400
     mountaincar: 80
+  # The thesis' claims these runs judge (`beta-rl-report claims`; the rule is in
+  # beta_rl/report/claims.py): each compares group `better`, the one the thesis says is better,
+  # with group `than`, among the runs `within`, at the threshold above of their task;
+  # `earlier`: the verdict before that rule, where it differs.
+  claims:
+    C1:
+      says: Beta converges faster than the Gaussian on MountainCarContinuous (§4.1)
+      compare:
+        - {within: env=mountaincar, better: dist=beta, than: dist=gaussian}
+      earlier: reversed (read on the frames to 80 alone; Beta ends higher)
+    C2:
+      says: Beta converges faster than the Gaussian on Pendulum (§4.1)
+      compare:
+        - {within: env=pendulum, better: dist=beta, than: dist=gaussian}
+      earlier: not supported (read on the frames to −400 alone; the Gaussian ends higher)
 
 total_frames: ${experiment.frames.${experiment.scale}}
 resume: auto  # rerun with the same hydra.sweep.dir=... to continue a stopped sweep

@@ -30,19 +30,23 @@ experiment:
     inverted_pendulum: 500.0
     inverted_double_pendulum: 4679.85
     humanoid: 331.3
-  # The verdict of C6, fixed on 2026-12-21 at 16:18 UTC, before any run of these reruns had
-  # finished (the first two, InvertedPendulum seed 0 of each distribution, were at 40% of their
-  # budget; their progress bars had shown evaluations of 1,000 for both).
-  # "Better" as in fig4_3.yaml: A is better than B when the interval of P(A > B) of the final
-  # return lies above 0.5 or that of the frames ratio A / B below 1, and worse on neither.
-  # "Unstable" (the thesis: the Gaussian "plummets ..., then repeats"): a run falls back when an
-  # evaluation after its first one at or above the threshold lies below the threshold; its
-  # fall-back share is the fraction of those later evaluations below it (runs that never reach
-  # the threshold have none). The Gaussian is less stable on a task when the interval of
-  # P(Beta's share < the Gaussian's) lies above 0.5.
-  # C6 (Beta better on all three, the Gaussian unstable): supported if Beta is better on all
-  # three tasks and the Gaussian less stable on at least two; reversed if the Gaussian is better
-  # on all three; otherwise not supported. Humanoid needs at least 5 seeds per distribution.
+  # The thesis' claims these runs judge (`beta-rl-report claims`; the rule is in
+  # beta_rl/report/claims.py): each compares group `better`, the one the thesis says is better,
+  # with group `than`, among the runs `within`, at the threshold above of their task;
+  # `earlier`: the verdict before that rule, where it differs.
+  claims:
+    C6:
+      says: ACER, Beta better than the Gaussian on all three tasks, the Gaussian unstable (§4.2)
+      compare:
+        - {within: env=inverted_pendulum, better: dist=beta, than: dist=gaussian}
+        - {within: env=inverted_double_pendulum, better: dist=beta, than: dist=gaussian}
+        - {within: env=humanoid, better: dist=beta, than: dist=gaussian}
+      note: >-
+        "the Gaussian unstable" is not one of the rule's two metrics; the fall-back shares and
+        P(Beta falls back less) are in docs/results/fig4_2_acer.md.
+  # A run falls back when an evaluation after its first one at or above the threshold lies below
+  # it; its fall-back share is the fraction of those later evaluations below it (the thesis: the
+  # Gaussian "plummets ..., then repeats"). Humanoid needs at least 5 seeds per distribution.
 
 total_frames: ${experiment.frames.${experiment.scale}}
 replay_ratio: 8

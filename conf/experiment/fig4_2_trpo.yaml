@@ -32,6 +32,25 @@ experiment:
     inverted_pendulum: 500.0
     inverted_double_pendulum: 4670.5
     humanoid: 287.9
+  # The thesis' claims these runs judge (`beta-rl-report claims`; the rule is in
+  # beta_rl/report/claims.py): each compares group `better`, the one the thesis says is better,
+  # with group `than`, among the runs `within`, at the threshold above of their task;
+  # `earlier`: the verdict before that rule, where it differs.
+  claims:
+    C3:
+      says: TRPO on InvertedPendulum, the Gaussian slightly better than Beta (§4.2)
+      compare:
+        - {within: env=inverted_pendulum, better: dist=gaussian, than: dist=beta}
+    C4:
+      says: TRPO on InvertedDoublePendulum, Beta slightly better than the Gaussian (§4.2)
+      compare:
+        - {within: env=inverted_double_pendulum, better: dist=beta, than: dist=gaussian}
+      earlier: supported (read on the final return alone; Beta is the slower to the threshold)
+    C5:
+      says: TRPO on Humanoid, Beta about 2× faster than the Gaussian (§4.2)
+      compare:
+        - {within: env=humanoid, better: dist=beta, than: dist=gaussian}
+      earlier: reversed (read on the frames to 287.9 alone; Beta ends higher)
 
 total_frames: ${experiment.frames.${experiment.scale}}
 algo:

@@ -28,17 +28,23 @@ experiment:
   # One value for every replay ratio: thresholds are per task.
   thresholds:
     atv: 22.05
-  # The verdicts of C7 and C8, fixed on 2026-12-21 with r = 0.25 in, before any r = 1 or 4 run
-  # had finished.
-  # The two metrics are the report's: the final return (P(A > B), rliable interval) and the frames
-  # to the threshold (A / B, interval). A is better than B when P's interval lies above 0.5 or
-  # the frames ratio's lies below 1, and worse on neither.
-  # C7 (Beta better at every ratio), `beta-rl-report CURVES --panel replay_ratio`: supported if
-  # Beta is better than the Gaussian at all three ratios; reversed if the Gaussian is better at
-  # all three; otherwise not supported.
-  # C8 (higher ratios help Beta, not the Gaussian), `--panel dist --versus replay_ratio`, r = 4
-  # against r = 0.25 in each distribution: supported if r = 4 is better for Beta and not for the
-  # Gaussian; reversed if better for the Gaussian and not for Beta; otherwise not supported.
+  # The thesis' claims these runs judge (`beta-rl-report claims`; the rule is in
+  # beta_rl/report/claims.py): each compares group `better`, the one the thesis says is better,
+  # with group `than`, among the runs `within`, at the threshold above of their task;
+  # `earlier`: the verdict before that rule, where it differs.
+  claims:
+    C7:
+      says: ATV, Beta better than the Gaussian at every replay ratio (§4.3)
+      compare:
+        - {within: replay_ratio=0.25, better: dist=beta, than: dist=gaussian}
+        - {within: replay_ratio=1, better: dist=beta, than: dist=gaussian}
+        - {within: replay_ratio=4, better: dist=beta, than: dist=gaussian}
+    C8:
+      says: ATV, higher replay ratios help Beta, not the Gaussian (§4.3)
+      compare:
+        - {within: dist=beta, better: replay_ratio=4, than: replay_ratio=0.25}
+        - {within: dist=gaussian, better: replay_ratio=4, than: replay_ratio=0.25,
+           thesis: no better}
 
 total_frames: ${experiment.frames.${experiment.scale}}
 algo:

@@ -1,0 +1,143 @@
+"""The claims table: one rule, computed from the committed curves and the presets' declarations.
+
+``docs/results/claims.md`` and its copy in the README are what ``beta-rl-report claims`` writes
+from ``docs/results/*_curves.csv`` (2,000 replications, seed 0, as committed: about 10 s on one
+core), so a number edited by hand in either fails here."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from beta_rl.report import claims as cl
+from beta_rl.report.cli import _argv, main
+from beta_rl.report.runs import Curve, presets
+from beta_rl.report.stats import REPS
+
+ROOT = Path(__file__).parents[1]
+
+
+@pytest.fixture(scope="module")
+def judged() -> list[dict]:
+    return cl.claims(ROOT / "docs" / "results", REPS)
+
+
+def test_the_rule_on_every_kind_of_interval():
+    better, none, worse = (0.6, 0.9), (0.4, 0.7), (0.1, 0.45)  # P(A > B)
+    faster, level, slower = (0.5, 0.9), (0.8, 1.2), (1.1, 1.3)  # frames A / B
+    assert cl.verdict(better, level) == cl.verdict(none, faster) == cl.SUPPORTED
+    assert cl.verdict(better, faster) == cl.SUPPORTED
+    assert cl.verdict(worse, level) == cl.verdict(none, slower) == cl.REVERSED
+    assert cl.verdict(worse, slower) == cl.REVERSED
+    assert cl.verdict(better, slower) == cl.verdict(worse, faster) == cl.MIXED
+    assert cl.verdict(none, level) == cl.NOT_SUPPORTED
+    # An interval that touches no difference shows none: [0.5, 0.9] is not above 0.5.
+    assert cl.verdict((0.5, 0.9), (0.6, 1.0)) == cl.NOT_SUPPORTED
+    assert cl.verdict(better, None) == cl.SUPPORTED  # no threshold: the final return alone
+    # The thesis says A is no better: A better reverses that part; no difference supports it.
+    assert cl.as_stated(cl.SUPPORTED, "no better") == cl.REVERSED
+    assert cl.as_stated(cl.NOT_SUPPORTED, "no better") == cl.SUPPORTED
+    assert cl.as_stated(cl.REVERSED, "no better") == cl.SUPPORTED
+    assert cl.as_stated(cl.MIXED, "no better") == cl.MIXED
+    with pytest.raises(KeyError, match="thesis: worse"):
+        cl.as_stated(cl.SUPPORTED, "worse")
+    # A claim of several comparisons: the verdict they share, else not supported.
+    assert cl.combined([cl.SUPPORTED] * 3) == cl.SUPPORTED
+    assert cl.combined([cl.MIXED]) == cl.MIXED
+    assert cl.combined([cl.SUPPORTED, cl.SUPPORTED, cl.REVERSED]) == cl.NOT_SUPPORTED
+
+
+def test_every_claim_follows_from_its_two_intervals(judged):
+    """The verdicts of the committed curves, and each recomputed from its printed intervals."""
+    verdicts = {c["id"]: c["verdict"] for c in judged}
+    assert verdicts == {
+        "C1": cl.MIXED,  # Beta ends higher, reaches 80 later
+        "C2": cl.REVERSED,  # the Gaussian ends higher; no difference in speed
+        "C3": cl.NOT_SUPPORTED,
+        "C4": cl.MIXED,  # Beta ends higher, reaches the threshold later
+        "C5": cl.MIXED,
+        "C6": cl.NOT_SUPPORTED,
+        "C7": cl.SUPPORTED,  # faster at every ratio, the final returns level
+        "C8": cl.NOT_SUPPORTED,  # replay helps both
+    }
+    text = (ROOT / "docs" / "results" / "claims.md").read_text()
+    interval = r"(\d\.\d\d) \[(\d\.\d\d), (\d\.\d\d)\]"
+    rows = re.findall(rf"\| {interval} \| {interval} \| ([a-z ]+)(?:: the claim's part)?", text)
+    assert len(rows) == sum(len(c["comparisons"]) for c in judged) == 13
+    for row in rows:
+        p, r = [float(x) for x in row[1:3]], [float(x) for x in row[4:6]]
+        assert cl.verdict(p, r) == row[6].strip()
+
+
+def test_claims_md_and_the_readme_are_what_the_curves_give(judged):
+    body = cl.render(judged, REPS)
+    committed = (ROOT / "docs" / "results" / "claims.md").read_text()
+    assert committed == "# The thesis' claims\n\n" + body, "run: beta-rl-report claims --readme"
+    readme = (ROOT / "README.md").read_text()
+    assert readme.split(cl.BEGIN + "\n", 1)[1].split(cl.END, 1)[0] == body
+
+
+def test_a_hand_edited_number_is_caught(tmp_path, judged, capsys):
+    readme = tmp_path / "README.md"
+    edited = (ROOT / "README.md").read_text().replace("6.42 [5.92, 6.83]", "6.40 [5.92, 6.83]")
+    readme.write_text(edited)
+    body = cl.render(judged, REPS)
+    assert readme.read_text().split(cl.BEGIN + "\n", 1)[1].split(cl.END, 1)[0] != body
+    # The command puts the computed table back (cheaply: 50 replications).
+    results = tmp_path / "results"
+    results.mkdir()
+    for name in ("fig4_1", "fig4_2_trpo", "fig4_2_acer", "fig4_3"):
+        curves = f"{name}_curves.csv"
+        (results / curves).write_bytes((ROOT / "docs" / "results" / curves).read_bytes())
+    main(["--claims", "--results", str(results), "--readme", str(readme), "--reps", "50"])
+    assert "wrote" in capsys.readouterr().out
+    block = readme.read_text().split(cl.BEGIN + "\n", 1)[1].split(cl.END, 1)[0]
+    assert block == (results / "claims.md").read_text().split("\n", 2)[2]
+    assert "50 replications" in block and block.count("| C") == 9
+    with pytest.raises(SystemExit) as exit_:
+        main(["claims", "--results", str(tmp_path / "nowhere")])
+    assert exit_.value.code == 2 and "nowhere" in capsys.readouterr().err
+
+
+def test_each_claim_declares_its_groups_and_the_thesis_direction():
+    declared = {
+        cid: c for _, block in presets().values() for cid, c in block.get("claims", {}).items()
+    }
+    assert sorted(declared) == [f"C{i}" for i in range(1, 9)]
+    # C3: the thesis expects the Gaussian to be better.
+    assert declared["C3"]["compare"] == [
+        {"within": "env=inverted_pendulum", "better": "dist=gaussian", "than": "dist=beta"}
+    ]
+    assert declared["C8"]["compare"][1]["thesis"] == "no better"
+
+
+def test_a_declaration_that_names_no_runs_or_mixed_runs_is_an_error():
+    frames = np.arange(5) * 100.0
+    curves = [
+        Curve("p", "", s, "ac", "pendulum", d, frames, frames + s, overrides=ov)
+        for d in ("beta", "gaussian")
+        for s in range(4)
+        for ov in [{"dist": d, "seed": str(s), **({"lr": "0.1"} if s == 3 else {})}]
+    ]
+    spec = {"within": "env=pendulum", "better": "dist=beta", "than": "dist=gaussian"}
+    with pytest.raises(KeyError, match="differ in more than their seed"):
+        cl.judge("p", spec, curves, {"pendulum": 100}, 10)
+    with pytest.raises(KeyError, match="0 runs have"):
+        cl.judge("p", {**spec, "better": "dist=beta_mixture"}, curves, {"pendulum": 100}, 10)
+    with pytest.raises(KeyError, match="key=value"):
+        cl.judge("p", {**spec, "within": "pendulum"}, curves, {"pendulum": 100}, 10)
+
+
+def test_the_earlier_flags_are_subcommands():
+    assert _argv(["runs/sweep", "--panel", "replay_ratio"]) == [
+        "table", "runs/sweep", "--panel", "replay_ratio",
+    ]  # fmt: skip
+    assert _argv(["--tuning", "a.csv", "b"]) == ["tuning", "a.csv", "b"]
+    assert _argv(["--rollouts", "out.png", "r1", "r2", "--episodes", "1"]) == [
+        "rollouts", "out.png", "r1", "r2", "--episodes", "1",
+    ]  # fmt: skip
+    assert _argv(["r1", "--rollouts", "out.png"]) == ["rollouts", "out.png", "r1"]
+    assert _argv(["--claims"]) == ["claims"] and _argv(["claims"]) == ["claims"]
