@@ -141,3 +141,53 @@ def test_the_earlier_flags_are_subcommands():
     ]  # fmt: skip
     assert _argv(["r1", "--rollouts", "out.png"]) == ["rollouts", "out.png", "r1"]
     assert _argv(["--claims"]) == ["claims"] and _argv(["claims"]) == ["claims"]
+
+
+#: Intervals in the README's results that come from curves no docs/results page tabulates (the
+#: diagnostic MountainCar seeds, the 8-seed and the pre-stage-2 states of two claims): listed so
+#: that any other interval typed into the README fails below.
+NOT_TABULATED = {
+    "97.5 [97.2, 97.8]",
+    "19,968 [19,968, 24,960]",
+    "119,808 [113,152, 133,120]",
+    "0.43 [0.18, 0.71]",
+    "1.05 [0.57, 2.09]",
+    "0.3 [95.1, 95.5]",
+    "0.3 [94.4, 94.8]",
+    "0.81 [0.58, 1.00]",
+}
+
+
+def test_every_interval_in_the_readmes_results_is_a_generated_one():
+    """Each ``x [lo, hi]`` of the README's Results is in claims.md or in a docs/results table
+    (those tables are regenerated from their curves by test_report.py's slow test)."""
+    readme = (ROOT / "README.md").read_text()
+    results = readme[readme.index("## Results") : readme.index("## Layout")]
+    pages = "".join(p.read_text() for p in (ROOT / "docs" / "results").glob("*.md"))
+    number = r"-?[\d,]+(?:\.\d+)?"
+    found = set(re.findall(rf"{number} \[{number}, {number}\]", results))
+    assert found - NOT_TABULATED <= set(re.findall(rf"{number} \[{number}, {number}\]", pages))
+    assert found >= NOT_TABULATED  # a listed one gone from the README leaves the list
+
+
+def test_the_numbers_in_the_prose_of_c5_and_c6_are_the_curves():
+    """Two sentences whose numbers are no table's: TRPO Humanoid's last run to the threshold, and
+    the fall-back shares of the three ACER InvertedPendulum Gaussian runs that fall back most."""
+    from collections import defaultdict
+
+    from beta_rl.report.runs import csv_curves
+    from beta_rl.report.stats import per_run
+
+    def groups(name: str) -> dict:
+        out = defaultdict(list)
+        for c in csv_curves(ROOT / "docs" / "results" / f"{name}_curves.csv"):
+            out[(c.env, c.dist)].append(c)
+        return out
+
+    trpo = groups("fig4_2_trpo")
+    last = max(per_run(trpo[("humanoid", d)]).reach.max() for d in ("beta", "gaussian"))
+    assert f"(by {last:,.0f} frames)" in (ROOT / "docs" / "results" / "fig4_2_trpo.md").read_text()
+    shares = np.sort(per_run(groups("fig4_2_acer")[("inverted_pendulum", "gaussian")]).fallback)
+    top = ", ".join(f"{s:.2f}" for s in shares[-3:])
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert f"(shares {top})" in readme and f"{shares.mean():.0%} of their later" in readme
