@@ -20,9 +20,12 @@ from beta_rl.report.stats import REPS
 ROOT = Path(__file__).parents[1]
 
 
-@pytest.fixture(scope="module")
-def judged() -> list[dict]:
-    return cl.claims(ROOT / "docs" / "results", REPS)
+CLAIMS_MD = ROOT / "docs" / "results" / "claims.md"
+
+
+def _block(readme: str) -> str:
+    """The README's copy of claims.md."""
+    return readme.split(cl.BEGIN + "\n", 1)[1].split(cl.END, 1)[0]
 
 
 def test_the_rule_on_every_kind_of_interval():
@@ -50,10 +53,11 @@ def test_the_rule_on_every_kind_of_interval():
     assert cl.combined([cl.SUPPORTED, cl.SUPPORTED, cl.REVERSED]) == cl.NOT_SUPPORTED
 
 
-def test_every_claim_follows_from_its_two_intervals(judged):
-    """The verdicts of the committed curves, and each recomputed from its printed intervals."""
-    verdicts = {c["id"]: c["verdict"] for c in judged}
-    assert verdicts == {
+def test_claims_md_and_the_readme_are_what_the_curves_give():
+    """The one test that computes the claims (about 10 s of CPU at the committed 2,000
+    replications); the others read the committed file it checks."""
+    judged = cl.claims(ROOT / "docs" / "results", REPS)
+    assert {c["id"]: c["verdict"] for c in judged} == {
         "C1": cl.MIXED,  # Beta ends higher, reaches 80 later
         "C2": cl.REVERSED,  # the Gaussian ends higher; no difference in speed
         "C3": cl.NOT_SUPPORTED,
@@ -63,29 +67,30 @@ def test_every_claim_follows_from_its_two_intervals(judged):
         "C7": cl.SUPPORTED,  # faster at every ratio, the final returns level
         "C8": cl.NOT_SUPPORTED,  # replay helps both
     }
-    text = (ROOT / "docs" / "results" / "claims.md").read_text()
-    interval = r"(\d\.\d\d) \[(\d\.\d\d), (\d\.\d\d)\]"
-    rows = re.findall(rf"\| {interval} \| {interval} \| ([a-z ]+)(?:: the claim's part)?", text)
-    assert len(rows) == sum(len(c["comparisons"]) for c in judged) == 13
+    body = cl.render(judged, REPS)
+    assert CLAIMS_MD.read_text() == "# The thesis' claims\n\n" + body, (
+        "run: beta-rl-report claims --readme README.md"
+    )
+    assert _block((ROOT / "README.md").read_text()) == body
+
+
+def test_every_verdict_follows_from_its_two_intervals():
+    rows = re.findall(
+        r"\| (\d\.\d\d) \[(\d\.\d\d), (\d\.\d\d)\] \| (\d\.\d\d) \[(\d\.\d\d), (\d\.\d\d)\] \| "
+        r"([a-z ]+)",
+        CLAIMS_MD.read_text(),
+    )
+    assert len(rows) == 13  # C1–C5 one comparison each, C6 and C7 three, C8 two
     for row in rows:
         p, r = [float(x) for x in row[1:3]], [float(x) for x in row[4:6]]
         assert cl.verdict(p, r) == row[6].strip()
 
 
-def test_claims_md_and_the_readme_are_what_the_curves_give(judged):
-    body = cl.render(judged, REPS)
-    committed = (ROOT / "docs" / "results" / "claims.md").read_text()
-    assert committed == "# The thesis' claims\n\n" + body, "run: beta-rl-report claims --readme"
-    readme = (ROOT / "README.md").read_text()
-    assert readme.split(cl.BEGIN + "\n", 1)[1].split(cl.END, 1)[0] == body
-
-
-def test_a_hand_edited_number_is_caught(tmp_path, judged, capsys):
+def test_a_hand_edited_number_is_caught(tmp_path, capsys):
     readme = tmp_path / "README.md"
     edited = (ROOT / "README.md").read_text().replace("6.42 [5.92, 6.83]", "6.40 [5.92, 6.83]")
     readme.write_text(edited)
-    body = cl.render(judged, REPS)
-    assert readme.read_text().split(cl.BEGIN + "\n", 1)[1].split(cl.END, 1)[0] != body
+    assert _block(edited) != CLAIMS_MD.read_text().split("\n", 2)[2]
     # The command puts the computed table back (cheaply: 50 replications).
     results = tmp_path / "results"
     results.mkdir()
@@ -94,7 +99,7 @@ def test_a_hand_edited_number_is_caught(tmp_path, judged, capsys):
         (results / curves).write_bytes((ROOT / "docs" / "results" / curves).read_bytes())
     main(["--claims", "--results", str(results), "--readme", str(readme), "--reps", "50"])
     assert "wrote" in capsys.readouterr().out
-    block = readme.read_text().split(cl.BEGIN + "\n", 1)[1].split(cl.END, 1)[0]
+    block = _block(readme.read_text())
     assert block == (results / "claims.md").read_text().split("\n", 2)[2]
     assert "50 replications" in block and block.count("| C") == 9
     with pytest.raises(SystemExit) as exit_:

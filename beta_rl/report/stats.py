@@ -79,8 +79,9 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
     two columns are equal), averaged over tasks.
 
     U is counted here over the pairs (wins + ties / 2, integers and halves, so exact) instead of
-    through scipy's ``mannwhitneyu``, which is 20× slower inside a bootstrap: the value is the
-    same bit for bit (``tests/test_report.py`` checks it against rliable's).
+    through scipy's ``mannwhitneyu``, whose per-call overhead dominates a bootstrap
+    (``benchmarks/report_bootstrap.py``): the value is the same bit for bit
+    (``tests/test_report.py`` checks it against rliable's).
     """
     probs = []
     for task in range(x.shape[1]):

@@ -17,6 +17,7 @@ from omegaconf import OmegaConf
 
 from beta_rl.report.runs import LAST, final_return, finished
 from beta_rl.report.runs import sources as sources_of
+from beta_rl.report.tables import markdown
 
 #: The config keys a tuning sweep (``+experiment=fig4_1_tune``) varies, besides the seed.
 TUNED_KEYS = (
@@ -117,19 +118,16 @@ def tuning(sources: str | Path | Sequence[str | Path], write: str | Path | None 
             continue  # incomplete: cannot win
         if head not in best or score[key] > score[best[head]]:
             best[head] = key
-    lines = [
-        "| algo | env | dist | settings | seeds | final return per seed | mean |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
-    ]
+    rows = []
     for key in sorted(groups, key=lambda k: (k[:3], -score[k])):
         runs = sorted(groups[key])
         mark = "**" if best.get(key[:3]) == key else ""
-        settings = _settings(key)
-        per_seed = ", ".join(f"{v:.1f}" for _, v in runs)
-        lines.append(
-            f"| {key[0]} | {key[1]} | {key[2]} | {mark}{settings}{mark} | "
-            f"{','.join(str(s) for s, _ in runs)} | {per_seed} | {mark}{score[key]:.1f}{mark} |"
-        )
+        rows.append([
+            *key[:3], f"{mark}{_settings(key)}{mark}", ",".join(str(s) for s, _ in runs),
+            ", ".join(f"{v:.1f}" for _, v in runs), f"{mark}{score[key]:.1f}{mark}",
+        ])  # fmt: skip
+    head = ["algo", "env", "dist", "settings", "seeds", "final return per seed", "mean"]
+    lines = markdown(head, rows)
     if write is not None:
         Path(write).mkdir(parents=True, exist_ok=True)
         for (algo, env, dist), key in sorted(best.items()):
