@@ -136,7 +136,7 @@ def test_a_declaration_that_names_no_runs_or_mixed_runs_is_an_error():
         cl.judge("p", {**spec, "within": "pendulum"}, curves, {"pendulum": 100}, 10)
 
 
-def test_the_earlier_flags_are_subcommands():
+def test_the_earlier_flags_are_subcommands(tmp_path, capsys):
     assert _argv(["runs/sweep", "--panel", "replay_ratio"]) == [
         "table", "runs/sweep", "--panel", "replay_ratio",
     ]  # fmt: skip
@@ -146,6 +146,10 @@ def test_the_earlier_flags_are_subcommands():
     ]  # fmt: skip
     assert _argv(["r1", "--rollouts", "out.png"]) == ["rollouts", "out.png", "r1"]
     assert _argv(["--claims"]) == ["claims"] and _argv(["claims"]) == ["claims"]
+    with pytest.raises(SystemExit) as exit_:  # the earlier flag, a bad path: one line
+        main(["--tuning", str(tmp_path / "missing.csv")])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and "missing.csv" in err
 
 
 #: Intervals in the README's results that come from curves no docs/results page tabulates (the

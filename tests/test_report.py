@@ -279,12 +279,12 @@ def test_the_committed_tuning_curves_give_the_tuned_defaults(tmp_path):
     assert table.count("**") == 4 * 4  # one winner per (task, dist)
 
 
-def test_the_committed_trpo_reruns_give_the_claims_row(tmp_path, capsys):
+def test_the_committed_trpo_reruns_give_their_table(tmp_path, capsys):
     committed = Path(__file__).parents[1] / "docs" / "results" / "fig4_2_trpo_curves.csv"
     out = _table(capsys, committed, "--out", tmp_path)
     rows = [r for r in out.splitlines() if r.startswith("| inverted_pendulum | dist=")]
     assert len(rows) == 2 and all("| 10 | 1,004,800 |" in r and "| 500 |" in r for r in rows)
-    # InvertedDoublePendulum and Humanoid, 10 seeds per dist (the claims: tests/test_claims.py).
+    # 10 seeds per task and dist (their numbers: the slow test below; the claims: test_claims.py).
     rows = [r for r in out.splitlines() if r.startswith("| inverted_double_pendulum | dist=")]
     assert len(rows) == 2 and all("| 10 | 1,011,968 |" in r and "| 4670.5 |" in r for r in rows)
     rows = [r for r in out.splitlines() if r.startswith("| humanoid | dist=")]

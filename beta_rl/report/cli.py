@@ -113,7 +113,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         try:
             return action()
         except (FileNotFoundError, KeyError, ConfigError) as err:
-            print(f"beta-rl-report: error: {err.args[0] if err.args else err}", file=sys.stderr)
+            # A KeyError's str() quotes its message; an OSError's names the file.
+            msg = err.args[0] if isinstance(err, KeyError) and err.args else err
+            print(f"beta-rl-report: error: {msg}", file=sys.stderr)
             sys.exit(2)
 
     def curves() -> None:
