@@ -123,9 +123,9 @@ def judge(preset: str, spec: dict, curves: list[Curve], thresholds: dict, reps: 
     where = _tokens(spec.get("within"))
     a = _group(curves, preset, {**where, **_tokens(spec["better"])})
     b = _group(curves, preset, {**where, **_tokens(spec["than"])})
-    env = {c.env for c in a + b}
-    if len(env) > 1 or env.pop() not in thresholds:
-        raise KeyError(f"{preset}: {spec}: one task with a threshold; got {sorted(env)}")
+    env = sorted({c.env for c in a + b})
+    if len(env) > 1 or env[0] not in thresholds:
+        raise KeyError(f"{preset}: {spec}: one task with a threshold; got {env}")
     threshold = float(thresholds[a[0].env])
     ga, gb = per_run(a, threshold), per_run(b, threshold)
     return Comparison(
