@@ -203,7 +203,9 @@ def _train(cfg: DictConfig, run_dir: Path, state: dict[str, Any] | None, auto: b
             result = loop.train(cfg, device, logger, run_dir, state, stop)
         finally:
             logger.close()
-    from beta_rl.report import plot_learning_curve
+    from beta_rl.report import plot_learning_curve, write_summary
 
     plot_learning_curve(run_dir, title=name)
-    return {**result, "wall_time": time.perf_counter() - start, "run_dir": str(run_dir)}
+    result = {**result, "wall_time": time.perf_counter() - start, "run_dir": str(run_dir)}
+    write_summary(run_dir, result)  # last: the mark that the run ended
+    return result
