@@ -14,16 +14,17 @@ $(BIN)/python:
 
 # Stamps: reinstall only when pyproject.toml changes. torch goes first so that pip keeps the
 # pinned wheel (TORCH=... overrides it, e.g. a CUDA build) instead of resolving its own.
+# `make run` and `make test` get every extra (`pip install beta-rl` alone is the light core).
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet "$(TORCH)"
-	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/python -m pip install --quiet -e ".[all]"
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $@
 
-# The SLURM / submitit launchers (hydra/launcher=slurm); the ray one is apart: pyproject's `ray`.
+# The joblib, SLURM and submitit launchers (also in `[all]`); the ray one is apart: pyproject's `ray`.
 $(VENV)/.installed-cluster: $(VENV)/.installed
 	$(BIN)/python -m pip install --quiet -e ".[cluster]"
 	touch $@

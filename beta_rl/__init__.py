@@ -3,17 +3,99 @@
 Chou, Maturana & Scherer, "Improving Stochastic Policy Gradients in Continuous Control with Deep
 Reinforcement Learning using the Beta Distribution" (ICML 2017); Chou, "The Beta Policy for
 Continuous Control Reinforcement Learning" (CMU thesis, 2017).
+
+Importing the package imports only the standard library: ``ScaledBeta`` and ``BoundedNormal``
+load :mod:`beta_rl.distributions` (torch) on first use; ``beta_rl/OffRoad-v0`` is registered
+with gymnasium, and the ``${loguniform:...}`` resolver with OmegaConf, when those are imported
+(at once if they already are), and the task's code is loaded when ``gymnasium.make`` builds it.
 """
 
 from __future__ import annotations
 
-from omegaconf import OmegaConf as _OmegaConf
+import importlib.abc
+import importlib.util
+import sys
+from collections.abc import Callable
+from types import ModuleType
+from typing import Any
 
-from beta_rl.distributions import BoundedNormal, ScaledBeta
-from beta_rl.envs.offroad import register as _register_offroad
 from beta_rl.errors import ConfigError
 
-_register_offroad()  # gymnasium.make("beta_rl/OffRoad-v0")
+__all__ = ["BoundedNormal", "ConfigError", "ScaledBeta", "__version__"]
+__version__ = "0.1.0"
+
+_LAZY = {"BoundedNormal": "beta_rl.distributions", "ScaledBeta": "beta_rl.distributions"}
+
+
+def __getattr__(name: str) -> Any:
+    """``beta_rl.ScaledBeta`` and ``beta_rl.BoundedNormal``, imported on first access (PEP 562)."""
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'beta_rl' has no attribute {name!r}")
+
+
+class _PostImportHooks(importlib.abc.MetaPathFinder):
+    """Calls ``callback(module)`` right after a module's code has run, the first time it is
+    imported: a finder that locates the module as the others would and wraps its loader's
+    ``exec_module`` (the loader itself, and so the module's ``__spec__`` and resources, stay the
+    standard ones). A spec looked up but never loaded (``importlib.util.find_spec``) leaves the
+    hook in place."""
+
+    def __init__(self) -> None:
+        self.hooks: dict[str, list[Callable[[ModuleType], None]]] = {}
+        self._finding: set[str] = set()
+
+    def find_spec(self, fullname: str, path=None, target=None):
+        if fullname not in self.hooks or fullname in self._finding:
+            return None
+        self._finding.add(fullname)
+        try:
+            spec = importlib.util.find_spec(fullname)  # as the other finders see it
+        finally:
+            self._finding.discard(fullname)
+        loader = getattr(spec, "loader", None)
+        if loader is None or not hasattr(loader, "exec_module"):
+            return spec
+        exec_module = loader.exec_module
+
+        def exec_then_hooks(module: ModuleType) -> None:
+            exec_module(module)
+            vars(loader).pop("exec_module", None)  # the loader's own again
+            for callback in self.hooks.pop(fullname, []):
+                callback(module)
+
+        loader.exec_module = exec_then_hooks
+        return spec
+
+
+_HOOKS = _PostImportHooks()
+
+
+def when_imported(name: str, callback: Callable[[ModuleType], None]) -> None:
+    """Call ``callback(module)`` once module ``name`` is imported: now if it already is."""
+    module = sys.modules.get(name)
+    if module is not None:
+        callback(module)
+        return
+    _HOOKS.hooks.setdefault(name, []).append(callback)
+    if _HOOKS not in sys.meta_path:
+        sys.meta_path.insert(0, _HOOKS)
+
+
+def _register_offroad(gym: ModuleType) -> None:
+    """``gymnasium.make("beta_rl/OffRoad-v0")``: its code (:mod:`beta_rl.envs.offroad`) is
+    imported by gymnasium when it builds the environment."""
+    if "beta_rl/OffRoad-v0" not in gym.registry:
+        gym.register(
+            "beta_rl/OffRoad-v0",
+            entry_point="beta_rl.envs.offroad:OffRoadGymEnv",
+            max_episode_steps=100,
+        )
+
+
+when_imported("gymnasium", _register_offroad)
 
 
 def _loguniform(low: float, high: float, seed: int) -> float:
@@ -28,8 +110,9 @@ def _loguniform(low: float, high: float, seed: int) -> float:
     return math.exp(math.log(float(low)) + u * (math.log(float(high)) - math.log(float(low))))
 
 
-if not _OmegaConf.has_resolver("loguniform"):
-    _OmegaConf.register_new_resolver("loguniform", _loguniform)
+def _register_resolvers(omegaconf: ModuleType) -> None:
+    if not omegaconf.OmegaConf.has_resolver("loguniform"):
+        omegaconf.OmegaConf.register_new_resolver("loguniform", _loguniform)
 
-__all__ = ["BoundedNormal", "ConfigError", "ScaledBeta", "__version__"]
-__version__ = "0.1.0"
+
+when_imported("omegaconf", _register_resolvers)

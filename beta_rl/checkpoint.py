@@ -158,6 +158,8 @@ RESUMABLE_CHANGES = (
     "logger",
     "checkpoint",
 )
+# Settings of speed, not of the run, that a resumed run may change too (unlisted in messages).
+_SPEED_SETTINGS = ("threads",)
 
 
 def check_resumable(state: dict[str, Any], cfg: DictConfig) -> None:
@@ -173,7 +175,7 @@ def check_resumable(state: dict[str, Any], cfg: DictConfig) -> None:
         key=lambda d: d[0] not in ("algo.name", "env.name", "dist.name"),
     )
     for key, was, new in differences:
-        if key.split(".")[0] not in RESUMABLE_CHANGES:
+        if key.split(".")[0] not in (*RESUMABLE_CHANGES, *_SPEED_SETTINGS):
             raise ConfigError(
                 f"resume={state.get('path')}: the checkpoint was written with {key}={was}, "
                 f"this run has {key}={new}; allowed: the checkpoint's config, changing only "

@@ -25,11 +25,17 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterator
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import torch
 from torch import distributions as D
 from torch.distributions import constraints
-from torchrl.modules import TruncatedNormal
+
+from beta_rl import when_imported
+
+if TYPE_CHECKING:
+    from torchrl.modules import TruncatedNormal
 
 __all__ = [
     "CLIP_MODES",
@@ -537,7 +543,6 @@ def _standard_truncated_moments(
     return log_z, torch.where(flip, -mean, mean), second
 
 
-@D.register_kl(TruncatedNormal, TruncatedNormal)
 def _kl_truncated_normal(p: TruncatedNormal, q: TruncatedNormal) -> torch.Tensor:
     """KL(p‖q) for two TorchRL ``TruncatedNormal`` on the same bounds, in closed form, summed
     over action dimensions.
@@ -581,6 +586,15 @@ def _kl_truncated_normal(p: TruncatedNormal, q: TruncatedNormal) -> torch.Tensor
         + (2.0 * sigma_p * mean_t * gap + gap**2) / (2.0 * sigma_q**2)
     )
     return kl.sum(-1).to(dtype)
+
+
+def _register_truncated_normal_kl(modules: ModuleType) -> None:
+    """Register :func:`_kl_truncated_normal` once ``torchrl.modules`` is imported: importing
+    TorchRL here would load its environments (and MuJoCo) for every user of this module."""
+    D.register_kl(modules.TruncatedNormal, modules.TruncatedNormal)(_kl_truncated_normal)
+
+
+when_imported("torchrl.modules", _register_truncated_normal_kl)
 
 
 # -- the entropy bonus --------------------------------------------------------------------------

@@ -7,7 +7,7 @@ import contextlib
 import signal as _signal
 from pathlib import Path
 
-__all__ = ["ConfigError", "Stopped", "TrainingDiverged"]
+__all__ = ["ConfigError", "Interrupted", "Stopped", "TrainingDiverged"]
 
 
 class ConfigError(ValueError):
@@ -21,6 +21,21 @@ class TrainingDiverged(RuntimeError):
     """A NaN or inf in a loss, gradient or parameter: the run stops before the bad update is
     applied or checkpointed. The message names the iteration, the value and the last good
     checkpoint, which stays intact; ``cli.py`` prints it as one line (exit code 3)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM outside training (while Python, the libraries or the run start up, or
+    between the jobs of a sweep): ``beta-rl`` raises it from its signal handler, wherever the
+    process is, and reports it in one line with exit code 128 + :attr:`signum`. A
+    ``KeyboardInterrupt``, so that no ``except Exception`` of a library swallows it."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = int(signum)
+        super().__init__(_signal.Signals(signum).name)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
 
 
 class Stopped(Exception):

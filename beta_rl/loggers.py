@@ -19,6 +19,7 @@ their rows beyond the checkpoint's frame count, so no step is logged twice.
 from __future__ import annotations
 
 import csv
+import importlib.util
 import netrc
 import os
 import socket
@@ -185,6 +186,11 @@ def check_logger(cfg: DictConfig) -> None:
                 "(pip install tensorboard); allowed here: wandb, csv, none"
             ) from None
     if backend == "wandb":
+        if importlib.util.find_spec("wandb") is None:
+            raise ConfigError(
+                "logger=wandb: the wandb package is not installed (pip install 'beta-rl[wandb]'); "
+                "allowed here: csv, tensorboard, none"
+            )
         mode = cfg.get("mode", "offline")
         if mode not in WANDB_MODES:
             raise ConfigError(f"logger.mode={mode}; allowed: {', '.join(WANDB_MODES)}")

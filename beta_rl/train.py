@@ -3,6 +3,7 @@ algorithm that ``algo._target_`` names), summarize."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import random
 import re
@@ -21,6 +22,7 @@ from beta_rl.errors import ConfigError
 from beta_rl.loggers import LOGGERS, RunLogger, check_logger
 from beta_rl.models import MODELS
 from beta_rl.policies import action_bounds, validate_dist
+from beta_rl.threads import intra_op_threads, job_threads
 from beta_rl.trainers import loop
 from beta_rl.trainers.checks import get, integer, number
 from beta_rl.trainers.common import GracefulStop
@@ -41,6 +43,7 @@ def validate(cfg: DictConfig) -> None:
     integer(cfg, "log_interval_frames", 1)
     integer(cfg, "eval.interval_frames", 1)
     integer(cfg, "eval.episodes", 1)
+    job_threads(get(cfg, "threads"))
     device = get(cfg, "device")
     if not isinstance(device, str) or not _DEVICE.match(device):
         raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
@@ -114,8 +117,9 @@ def _requeued(run_dir: Path) -> bool:
     return restarts.isdigit() and int(restarts) > 0 and (run_dir / "checkpoints" / LAST).is_file()
 
 
-def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
-    """Train one configuration and write its metrics, learning curve and summary to ``run_dir``.
+def train(cfg: DictConfig, run_dir: str | Path, jobs: int = 1) -> dict[str, Any]:
+    """Train one configuration and write its metrics, learning curve and summary to ``run_dir``;
+    ``jobs`` launched jobs run at once on this machine (``threads=auto`` takes a share).
 
     Returns:
         ``final_return`` (the last deterministic evaluation), ``frames``, ``wall_time`` (s) and
@@ -150,12 +154,13 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     # SIGINT/SIGTERM (and submitit's SIGUSR2) stop the loop at the end of an iteration, with a
     # checkpoint there; the loggers are flushed and closed (wandb's offline run finished) before
     # Stopped reaches cli.py.
-    with GracefulStop() as stop:
+    with GracefulStop() as stop, intra_op_threads(job_threads(cfg.threads, jobs)):
         try:
             result = loop.train(cfg, device, logger, run_dir, state, stop)
         finally:
             logger.close()
-    from beta_rl.report import plot_learning_curve
+    if importlib.util.find_spec("matplotlib") is not None:  # the beta-rl[report] extra
+        from beta_rl.report import plot_learning_curve
 
-    plot_learning_curve(run_dir, title=name)
+        plot_learning_curve(run_dir, title=name)
     return {**result, "wall_time": time.perf_counter() - start, "run_dir": str(run_dir)}

@@ -19,6 +19,10 @@ defaults:
 seed: 0                            # seeds torch, numpy, the environments and the RBF features
 total_frames: ${env.total_frames}  # environment steps to train for (the env's default budget)
 device: auto                       # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N
+threads: auto                      # torch intra-op threads of the run's learner: auto = the cores
+                                   # this job may use ÷ the jobs its launcher runs at once (joblib's
+                                   # n_jobs); the processes it starts (collector workers, ACER's
+                                   # extra learners) use 1 (beta_rl/threads.py)
 log_interval_frames: 2000          # log training metrics every this many frames
 resume: null                       # a checkpoint to continue from, or auto: this run
                                    # directory's newest if any (set hydra.run.dir), else a fresh start
@@ -46,6 +50,6 @@ hydra:
     chdir: false
   callbacks:
     failed_jobs:             # a multirun's failed jobs, from their FAILED files, whatever the
-      _target_: cli.FailedJobs  # launcher (joblib workers, SLURM jobs): the command exits 1
+      _target_: beta_rl.app.FailedJobs  # launcher (joblib workers, SLURM jobs): the command exits 1
     preflight:               # bad input stops a run (a sweep) before its directory is written
-      _target_: cli.Preflight
+      _target_: beta_rl.app.Preflight

@@ -129,9 +129,16 @@ def make_env(
         raise ConfigError(
             f"env.id={cfg.id}: not a registered gymnasium environment ({err})"
         ) from None
-    base = GymBatchEnv(
-        [partial(_gym_factory, cfg.id, kwargs) for _ in range(num_envs)], cfg.id, device=device
-    )
+    try:
+        base = GymBatchEnv(
+            [partial(_gym_factory, cfg.id, kwargs) for _ in range(num_envs)], cfg.id, device=device
+        )
+    except gym.error.DependencyNotInstalled as err:  # a MuJoCo task without the mujoco package
+        extra = "beta-rl[mujoco]" if "mujoco" in str(err).lower() else "its package"
+        raise ConfigError(
+            f"env.id={cfg.id}: needs a package not installed here ({str(err).splitlines()[0]}); "
+            f"allowed: install {extra}, or a task whose packages are installed"
+        ) from None
     spec = base.action_spec
     transforms: list[Transform] = []
     if isinstance(spec, Bounded):

@@ -29,12 +29,14 @@ the map terminates the episode and costs ``exit_penalty``; ``max_episode_steps``
 
 :class:`OffRoadEnv` is the batched TorchRL environment (``batch_size=[B]``, any device, per-vehicle
 resets); :class:`OffRoadGymEnv` is the one-vehicle gymnasium version, registered as
-``beta_rl/OffRoad-v0`` when :mod:`beta_rl` is imported (``gymnasium.make("beta_rl:beta_rl/OffRoad-v0")``
-imports it first). Both run the same :class:`OffRoadSim`.
+``beta_rl/OffRoad-v0`` once both :mod:`beta_rl` and gymnasium are imported
+(``gymnasium.make("beta_rl:beta_rl/OffRoad-v0")`` imports beta_rl first). Both run the same
+:class:`OffRoadSim`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import weakref
@@ -61,6 +63,7 @@ from beta_rl.envs.terrain import (
 )
 from beta_rl.envs.vehicle import VehicleModel
 from beta_rl.errors import ConfigError
+from beta_rl.threads import one_thread
 
 __all__ = ["GYM_ID", "MapBank", "OffRoadEnv", "OffRoadGymEnv", "OffRoadSim", "render_frame"]
 
@@ -168,14 +171,17 @@ class MapBank:
             draws.append(map_parameters(hi - lo, gen, self.terrain))
             rows.append(torch.arange(lo, hi, device=self.device))
         params = {k: torch.cat([d[k] for d in draws]) for k in draws[0]}
-        maps = render_maps(params, self.terrain)
-        idx = torch.cat(rows)
-        flat = padded(maps, self.terrain.obstacle_value).view(len(idx), -1)
-        oriented = flat[:, self._symmetries].view(-1, 1, side, side)  # row 8·i + s
-        self.grid.index_copy_(
-            0, (idx.unsqueeze(-1) * 8 + torch.arange(8, device=self.device)).reshape(-1), oriented
-        )
-        self.cdf.index_copy_(0, idx, _start_cdf(maps, self._start_cells, self.terrain))
+        # One thread on CPU, whatever the caller set: a build is a few ms of work, and intra-op
+        # threads on cores that other processes keep busy made it several times slower.
+        on_cpu = torch.device(self.device).type == "cpu"
+        with one_thread() if on_cpu else contextlib.nullcontext():
+            maps = render_maps(params, self.terrain)
+            idx = torch.cat(rows)
+            flat = padded(maps, self.terrain.obstacle_value).view(len(idx), -1)
+            oriented = flat[:, self._symmetries].view(-1, 1, side, side)  # row 8·i + s
+            rows_of = (idx.unsqueeze(-1) * 8 + torch.arange(8, device=self.device)).reshape(-1)
+            self.grid.index_copy_(0, rows_of, oriented)
+            self.cdf.index_copy_(0, idx, _start_cdf(maps, self._start_cells, self.terrain))
         self.built[chunks] = True
 
 
@@ -758,9 +764,3 @@ class OffRoadGymEnv(gym.Env):
             np.array(self._path),
             pose,
         )
-
-
-def register() -> None:
-    """Register ``beta_rl/OffRoad-v0`` with gymnasium (idempotent)."""
-    if GYM_ID not in gym.registry:
-        gym.register(GYM_ID, entry_point=f"{__name__}:OffRoadGymEnv", max_episode_steps=100)

@@ -30,6 +30,7 @@ from beta_rl.envs import env_kwargs, make_env
 from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 from beta_rl.models import Networks
 from beta_rl.policies import head_size, make_actor, policy_family
+from beta_rl.threads import available_cores
 
 __all__ = [
     "GracefulStop",
@@ -284,14 +285,7 @@ def num_workers(value: int | str) -> int:
     """``algo.num_workers``: an integer, or ``auto`` for one collector process per CPU core this
     job may use: a SLURM job's ``cpus_per_task``, else the cores of this process's affinity
     mask (not every core of a shared node)."""
-    if value != "auto":
-        return int(value)
-    slurm = os.environ.get("SLURM_CPUS_PER_TASK", "")
-    if slurm.isdigit() and int(slurm) > 0:
-        return int(slurm)
-    return max(
-        1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    )
+    return int(value) if value != "auto" else available_cores()
 
 
 def make_collector(

@@ -1,0 +1,207 @@
+"""Start-up latency of the ``beta-rl`` command and of the off-road task, quiet and under load.
+
+Measures, for this checkout's ``beta-rl`` and (``--baseline``) another checkout's, in one run and
+interleaved so that both see the same machine:
+
+* ``--help``; an error Hydra raises while composing (``dist=nope``); a bad value (``seed=abc``);
+* ``import beta_rl.distributions`` (and which of gymnasium, mujoco, wandb, matplotlib it loads);
+* a run's fixed start-up: launch to its first logged iteration (the actor-critic on Pendulum,
+  ``log_interval_frames`` = one collected batch, ``logger=csv``): the first row of
+  ``metrics.csv``;
+* ``gymnasium.make("beta_rl/OffRoad-v0")`` + ``reset(seed=new)``, four new seeds in one process.
+
+``--load N`` runs everything beside N busy processes (a pure-Python loop each), the situation of
+a sweep or of other users on the machine. Prints one table per measurement (median and best of
+``--repeats``).
+
+    python benchmarks/startup.py --baseline /work/main --load 0
+    python benchmarks/startup.py --baseline /work/main --load 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("gymnasium", "mujoco", "wandb", "matplotlib", "torchrl", "tensordict")
+
+OFFROAD = """
+import time, beta_rl, gymnasium as gym, torch
+gym.make("beta_rl/OffRoad-v0").reset(seed=12345)  # imports, first bank: not timed
+times = []
+for seed in range(4):
+    t = time.perf_counter()
+    env = gym.make("beta_rl/OffRoad-v0")
+    env.reset(seed=1000 + seed)
+    times.append(time.perf_counter() - t)
+print(torch.get_num_threads(), *times)
+"""
+
+IMPORTS = """
+import sys, time
+t = time.perf_counter()
+import beta_rl.distributions
+dt = time.perf_counter() - t
+print(dt, ",".join(m for m in {heavy!r} if m in sys.modules) or "-")
+"""
+
+
+@contextlib.contextmanager
+def busy(n: int) -> Iterator[None]:
+    """``n`` processes that keep a core busy each, for the duration."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        time.sleep(0.5 if n else 0)
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def command(checkout: Path) -> list[str]:
+    """The checkout's installed ``beta-rl`` (its own virtual environment)."""
+    return [str(checkout / ".venv" / "bin" / "beta-rl")]
+
+
+def python(checkout: Path) -> str:
+    return str(checkout / ".venv" / "bin" / "python")
+
+
+def timed(args: list[str], cwd: Path, env: dict[str, str]) -> tuple[float, int, str]:
+    t = time.perf_counter()
+    done = subprocess.run(args, cwd=cwd, capture_output=True, text=True, env=env, timeout=600)
+    return time.perf_counter() - t, done.returncode, done.stdout + done.stderr
+
+
+def first_frame(checkout: Path, cwd: Path, env: dict[str, str]) -> float:
+    """Launch to the first row of ``metrics.csv``: start-up, one collected batch of the 32
+    Pendulum copies and its update. The run is then killed (with its process group)."""
+    run = Path(tempfile.mkdtemp(dir=cwd))
+    args = [
+        *command(checkout),
+        "logger=csv",
+        "algo.num_envs=32",
+        "log_interval_frames=32",
+        "total_frames=1000000",
+        "eval.interval_frames=1000000",
+        f"hydra.run.dir={run}",
+    ]
+    t = time.perf_counter()
+    proc = subprocess.Popen(
+        args,
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    metrics = run / "metrics.csv"
+    try:
+        while time.perf_counter() - t < 300:
+            if metrics.exists() and "train/frames" in metrics.read_text():
+                return time.perf_counter() - t
+            if proc.poll() is not None:
+                raise RuntimeError(f"{args} exited with {proc.returncode} before its first frame")
+            time.sleep(0.01)
+        raise RuntimeError(f"{args}: no frame within 300 s")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def row(name: str, values: list[float], unit: str = "s") -> str:
+    return (
+        f"| {name} | {statistics.median(values):.3f} | {min(values):.3f} | "
+        f"{max(values):.3f} | {len(values)} |"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--baseline", type=Path, help="another checkout with its own .venv")
+    parser.add_argument("--load", type=int, default=0, help="busy processes beside the runs")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--skip-run", action="store_true", help="no first-frame measurement")
+    args = parser.parse_args()
+    checkouts = {"this": ROOT}
+    if args.baseline is not None:
+        checkouts["baseline"] = args.baseline.resolve()
+    env = {**os.environ, "WANDB_MODE": "offline", "MPLBACKEND": "Agg", "PYTHONPATH": ""}
+    env.pop("OMP_NUM_THREADS", None)
+    results: dict[str, list[float]] = {}
+    notes: dict[str, str] = {}
+    with tempfile.TemporaryDirectory() as tmp, busy(args.load):
+        cwd = Path(tmp)
+        cases = {
+            "--help": ["--help"],
+            "dist=nope (Hydra composition error)": ["dist=nope"],
+            "seed=abc (bad value)": ["seed=abc"],
+        }
+        for _ in range(args.repeats):  # interleaved: both checkouts see the same machine
+            for label, checkout in checkouts.items():
+                for case, extra in cases.items():
+                    dt, code, out = timed([*command(checkout), *extra], cwd, env)
+                    expected = 0 if extra == ["--help"] else 2
+                    if code != expected:
+                        raise RuntimeError(f"{label} {extra}: exit {code}: {out[-2000:]}")
+                    results.setdefault(f"{label}: beta-rl {case}", []).append(dt)
+                script = IMPORTS.format(heavy=HEAVY)
+                out = subprocess.run(
+                    [python(checkout), "-c", script],
+                    cwd=cwd,
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                ).stdout.split()
+                results.setdefault(f"{label}: import beta_rl.distributions", []).append(
+                    float(out[0])
+                )
+                notes[f"{label}: import beta_rl.distributions"] = out[1]
+                if not args.skip_run:
+                    results.setdefault(f"{label}: launch to first logged iteration", []).append(
+                        first_frame(checkout, cwd, env)
+                    )
+                for threads in ("default", "1"):
+                    run_env = env if threads == "default" else {**env, "OMP_NUM_THREADS": "1"}
+                    out = subprocess.run(
+                        [python(checkout), "-c", OFFROAD],
+                        cwd=cwd,
+                        env=run_env,
+                        capture_output=True,
+                        text=True,
+                        check=True,
+                    ).stdout.split()
+                    key = f"{label}: OffRoad make + reset(seed=new), {out[0]} thread(s)"
+                    results.setdefault(key, []).extend(float(x) for x in out[1:])
+    load = os.getloadavg()
+    print(f"busy processes: {args.load}; load average after: {load[0]:.2f} {load[1]:.2f}")
+    for label, checkout in checkouts.items():
+        head = subprocess.run(
+            ["git", "-C", str(checkout), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(checkout), "status", "--porcelain"], capture_output=True, text=True
+        ).stdout.strip()
+        print(f"{label}: {checkout} at {head}{' + uncommitted changes' if dirty else ''}")
+    print("\n| measurement (s) | median | best | worst | n |\n|---|---|---|---|---|")
+    for name, values in results.items():
+        print(row(name, values) + (f" loads: {notes[name]}" if name in notes else ""))
+
+
+if __name__ == "__main__":
+    main()

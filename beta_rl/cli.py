@@ -1,0 +1,62 @@
+"""The ``beta-rl`` command: composes the config with Hydra and trains (:mod:`beta_rl.app`).
+
+Usage::
+
+    beta-rl                                   # Beta actor-critic on Pendulum (the default job)
+    beta-rl algo=ac dist=gaussian dist.clip=action env=mountaincar total_frames=100000
+    beta-rl -m dist=beta,gaussian seed=0,1,2  # a multirun sweep
+    beta-rl --cfg job                         # print the composed config
+    beta-rl --help                            # the groups, the config and more examples
+
+User errors (a bad value, an unknown option) print one line and exit with code 2; a run that
+diverges (a NaN or inf in a loss, gradient or parameter) stops with one line and exit code 3. Ctrl-C
+(SIGINT) or SIGTERM stops a run at the end of its iteration, with a checkpoint there, one line
+(``beta-rl: stopped by SIGTERM at 123,456 frames; resume with resume=auto hydra.run.dir=...``) and
+exit code 130 or 143; a second Ctrl-C stops at once (exit code 130). Before training begins
+(while Python, the libraries and the run start up) either signal stops at once, with one line
+and the same exit codes. In a multirun, a job that fails (a bad value in one combination, a
+crash) is reported in one line, its traceback written to ``<run_dir>/FAILED``, and the sweep goes
+on; the command then exits with code 1 and a line naming the failed jobs.
+
+This module imports nothing but the standard library (and :mod:`beta_rl.errors`) before it has set its signal handlers, so
+that a signal at any moment of start-up is one line rather than a traceback.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+
+from beta_rl.errors import Interrupted  # the standard library only (beta_rl/__init__.py)
+
+__all__ = ["main"]
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise Interrupted(signum)
+
+
+def main() -> None:
+    """Console-script entry point: :func:`beta_rl.app.main` with SIGINT and SIGTERM stopping at
+    once (training installs its own graceful handlers for its duration)."""
+    previous = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
+    try:
+        from beta_rl import app
+
+        app.main()
+    except KeyboardInterrupt as err:
+        signum = getattr(err, "signum", signal.SIGINT)
+        print(
+            f"beta-rl: stopped by {signal.Signals(signum).name} before training began",
+            file=sys.stderr,
+        )
+        sys.exit(128 + signum)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+
+
+if __name__ == "__main__":
+    main()
