@@ -12,7 +12,7 @@ with gymnasium, and the ``${loguniform:...}`` resolver with OmegaConf, when thos
 
 from __future__ import annotations
 
-import importlib.abc
+import importlib
 import importlib.util
 import sys
 from collections.abc import Callable
@@ -36,9 +36,10 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'beta_rl' has no attribute {name!r}")
 
 
-class _PostImportHooks(importlib.abc.MetaPathFinder):
+class _PostImportHooks:
     """Calls ``callback(module)`` right after a module's code has run, the first time it is
-    imported: a finder that locates the module as the others would and wraps its loader's
+    imported: a meta path finder (``importlib.abc.MetaPathFinder``'s protocol; that module
+    itself is not imported, it costs more than the rest of start-up here) that locates the module as the others would and wraps its loader's
     ``exec_module`` (the loader itself, and so the module's ``__spec__`` and resources, stay the
     standard ones). A spec looked up but never loaded (``importlib.util.find_spec``) leaves the
     hook in place."""

@@ -1,5 +1,5 @@
-"""Config composition, validation and the command line (``cli.main`` in this process; the
-installed command once, with the default logger)."""
+"""Config composition, validation and the command line (``cli.main``, the checkout's thin entry to
+:func:`beta_rl.cli.main`, in this process; the installed command once, with the default logger)."""
 
 from __future__ import annotations
 
@@ -34,6 +34,7 @@ def test_defaults_are_the_papers_settings():
     assert cfg.algo.gamma == 0.995 and cfg.algo.entropy_coeff == 0.001  # thesis §4
     assert cfg.algo.rbf.components * len(cfg.algo.rbf.bandwidths) == 400  # §4.1
     assert cfg.device == "auto"
+    assert cfg.threads == "auto"  # the job's share of the cores (beta_rl/threads.py)
 
 
 @pytest.mark.parametrize(
@@ -50,6 +51,8 @@ def test_defaults_are_the_papers_settings():
         ("algo.normalize_advantage=1", "algo.normalize_advantage=1: must be true or false"),
         ("eval.episodes=0", "eval.episodes=0: must be an integer >= 1"),
         ("logger.backend=mlflow", "logger.backend=mlflow; allowed: wandb, csv, tensorboard, none"),
+        ("threads=0", "threads=0: must be an integer >= 1 or auto"),
+        ("threads=two", "threads=two: must be an integer >= 1 or auto"),
     ],
 )
 def test_bad_values_raise_one_line_errors(override, message):
