@@ -47,6 +47,23 @@ for seed in range(4):
 print(torch.get_num_threads(), *times)
 """
 
+RBF = """
+import time, torch
+from beta_rl.models import RBFFeatures
+f = RBFFeatures.from_samples(torch.rand(10000, 3) * 2 - 1, components=100,
+                             bandwidths=[5.0, 2.0, 1.0, 0.5], seed=0)
+x = torch.randn(10, 3)
+out = []
+for threads in (1, 2):
+    torch.set_num_threads(threads)
+    f(x)
+    t = time.perf_counter()
+    for _ in range(200):
+        f(x)
+    out.append((time.perf_counter() - t) / 200)
+print(*out)
+"""
+
 IMPORTS = """
 import sys, time
 t = time.perf_counter()
@@ -166,10 +183,9 @@ def main() -> None:
                     text=True,
                     check=True,
                 ).stdout.split()
-                results.setdefault(f"{label}: import beta_rl.distributions", []).append(
-                    float(out[0])
-                )
-                notes[f"{label}: import beta_rl.distributions"] = out[1]
+                name = f"{label}: import beta_rl.distributions"
+                results.setdefault(name, []).append(float(out[0]))
+                notes[name] = out[1]
                 if not args.skip_run:
                     results.setdefault(f"{label}: launch to first logged iteration", []).append(
                         first_frame(checkout, cwd, env)
@@ -186,6 +202,20 @@ def main() -> None:
                     ).stdout.split()
                     key = f"{label}: OffRoad make + reset(seed=new), {out[0]} thread(s)"
                     results.setdefault(key, []).extend(float(x) for x in out[1:])
+            # Why threads=auto stops at the idle cores: one small layer's forward (the
+            # actor-critic's 400 RBF features of 10 states), on 1 and 2 intra-op threads.
+            out = subprocess.run(
+                [python(ROOT), "-c", RBF],
+                cwd=cwd,
+                env=env,
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout.split()
+            for threads, value in zip((1, 2), out, strict=True):
+                results.setdefault(f"RBF 10 × 400 forward, {threads} thread(s)", []).append(
+                    float(value)
+                )
     load = os.getloadavg()
     print(f"busy processes: {args.load}; load average after: {load[0]:.2f} {load[1]:.2f}")
     for label, checkout in checkouts.items():
@@ -200,7 +230,7 @@ def main() -> None:
         print(f"{label}: {checkout} at {head}{' + uncommitted changes' if dirty else ''}")
     print("\n| measurement (s) | median | best | worst | n |\n|---|---|---|---|---|")
     for name, values in results.items():
-        print(row(name, values) + (f" loads: {notes[name]}" if name in notes else ""))
+        print(row(name if name not in notes else f"{name} (loads: {notes[name]})", values))
 
 
 if __name__ == "__main__":

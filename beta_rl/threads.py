@@ -5,7 +5,8 @@ The ``threads`` key of the root config sets the torch intra-op threads of a run'
 job's own process); its child processes (collector workers, ACER's extra learners) use one. A
 synchronous collector's workers are idle while the learner updates and the learner waits while
 they step, so the learner can have the job's cores. ``auto`` is this job's share: the cores it
-may use (:func:`available_cores`) ÷ the jobs its launcher runs at once (:func:`concurrent_jobs`).
+may use (:func:`available_cores`) ÷ the jobs its launcher runs at once (:func:`concurrent_jobs`),
+capped by the cores other processes leave idle (:func:`idle_cores`).
 
 Nothing here imports torch at module level: the CLI imports this before the config composes.
 """
@@ -19,7 +20,14 @@ from typing import Any
 
 from beta_rl.errors import ConfigError
 
-__all__ = ["available_cores", "concurrent_jobs", "intra_op_threads", "job_threads", "one_thread"]
+__all__ = [
+    "available_cores",
+    "concurrent_jobs",
+    "idle_cores",
+    "intra_op_threads",
+    "job_threads",
+    "one_thread",
+]
 
 #: What a process started by a run (a collector worker, an ACER learner) reads at torch's import.
 CHILD_THREADS = "1"
@@ -52,11 +60,21 @@ def concurrent_jobs(hydra_cfg: Any) -> int:
     return max(1, n if n > 0 else available_cores() + 1 + n)
 
 
+def idle_cores() -> int:
+    """The cores of :func:`available_cores` that other processes do not keep busy: less the
+    1-minute load average (at least 1)."""
+    cores = available_cores()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    return max(1, min(cores, cores - round(load)))
+
+
 def job_threads(setting: Any, jobs: int = 1) -> int:
-    """The ``threads`` setting as a number: an integer >= 1 as it is, ``auto`` the job's share of
-    the cores, ``available_cores() // jobs`` (at least 1)."""
+    """The ``threads`` setting as a number: an integer >= 1 as it is; ``auto`` the job's share of
+    the cores, ``available_cores() // jobs``, and no more than the :func:`idle_cores` when it
+    starts (at least 1): threads on cores that other processes keep busy wait for each other,
+    and the small layers of these models then run many times slower (benchmarks/RESULTS.md)."""
     if setting == "auto":
-        return max(1, available_cores() // max(1, int(jobs)))
+        return max(1, min(available_cores() // max(1, int(jobs)), idle_cores()))
     if isinstance(setting, bool) or not isinstance(setting, int) or setting < 1:
         raise ConfigError(f"threads={setting}: must be an integer >= 1 or auto")
     return setting

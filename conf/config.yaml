@@ -21,8 +21,9 @@ total_frames: ${env.total_frames}  # environment steps to train for (the env's d
 device: auto                       # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N
 threads: auto                      # torch intra-op threads of the run's learner: auto = the cores
                                    # this job may use ÷ the jobs its launcher runs at once (joblib's
-                                   # n_jobs); the processes it starts (collector workers, ACER's
-                                   # extra learners) use 1 (beta_rl/threads.py)
+                                   # n_jobs), at most the cores idle at its start (load average);
+                                   # the processes it starts (collector workers, ACER's extra
+                                   # learners) use 1 (beta_rl/threads.py)
 log_interval_frames: 2000          # log training metrics every this many frames
 resume: null                       # a checkpoint to continue from, or auto: this run
                                    # directory's newest if any (set hydra.run.dir), else a fresh start

@@ -151,10 +151,15 @@ def test_a_signal_at_any_moment_of_start_up_is_one_line_and_128_plus_the_signal(
 
 def test_threads_auto_is_the_jobs_share_of_the_cores(monkeypatch):
     monkeypatch.setenv("SLURM_CPUS_PER_TASK", "8")  # the cores this job may use
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.2, 0.0, 0.0))  # a quiet machine
     assert job_threads("auto") == 8
     assert job_threads("auto", 3) == 2
     assert job_threads("auto", 20) == 1
     assert job_threads(5, 4) == 5
+    monkeypatch.setattr(os, "getloadavg", lambda: (5.6, 0.0, 0.0))  # others keep 6 cores busy
+    assert job_threads("auto") == 2 and job_threads("auto", 3) == 2 and job_threads(5) == 5
+    monkeypatch.setattr(os, "getloadavg", lambda: (11.0, 0.0, 0.0))
+    assert job_threads("auto") == 1
     for bad in (0, -1, 1.5, True, "many"):
         with pytest.raises(ConfigError, match=rf"^threads={bad}: must be an integer >= 1 or auto$"):
             job_threads(bad)
