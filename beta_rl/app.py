@@ -164,13 +164,11 @@ def run(cfg: DictConfig) -> float:
         # (preemption, scontrol requeue) leaves no result for submitit to take as its last.
         sys.exit(err.exit_code)
     except KeyboardInterrupt as err:  # a second Ctrl-C (GracefulStop), or one before training
-        name = signal.Signals(getattr(err, "signum", signal.SIGINT)).name
         print(
-            f"beta-rl: interrupted by {name} at once; resume=auto continues from the last "
-            "checkpoint",
+            "beta-rl: interrupted at once; resume=auto continues from the last checkpoint",
             file=sys.stderr,
         )
-        sys.exit(128 + getattr(err, "signum", signal.SIGINT))
+        sys.exit(128 + getattr(err, "signum", signal.SIGINT))  # SIGTERM too (Interrupted)
     except TrainingDiverged as err:
         if not multirun:
             print(f"beta-rl: error: {err}", file=sys.stderr)

@@ -48,6 +48,7 @@ hydra:
     dir: runs/sweeps/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${algo.name}_${dist.name}_${env.name}_s${seed}
   job:
+    name: beta-rl  # the run directory's log file: beta-rl.log
     chdir: false
   callbacks:
     failed_jobs:             # a multirun's failed jobs, from their FAILED files, whatever the

@@ -106,7 +106,7 @@ def test_a_bad_value_loads_no_logger_or_plotting_library(tmp_path):
 # (a signal while the run builds its logger inside train()), or the graceful stop of a run.
 STOPPED = re.compile(
     r"^beta-rl: (stopped by (SIGINT|SIGTERM) before training began"
-    r"|interrupted by (SIGINT|SIGTERM) at once; .*"
+    r"|interrupted at once; resume=auto continues from the last checkpoint"
     r"|stopped by (SIGINT|SIGTERM) at [\d,]+ frames; resume with .*)$"
 )
 
