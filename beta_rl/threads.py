@@ -46,13 +46,18 @@ def available_cores() -> int:
 
 def concurrent_jobs(hydra_cfg: Any) -> int:
     """How many jobs of this launch run at once on this machine, from Hydra's config of the job:
-    a joblib sweep's ``n_jobs`` (joblib's rule for negative values: cores + 1 + n_jobs), else 1
-    (a single run, the basic launcher's one job after another, and SLURM, submitit and ray jobs,
-    each of which gets its own CPUs)."""
+    a joblib sweep's ``n_jobs`` (joblib's rule for negative values: cores + 1 + n_jobs); for
+    ``submitit_local``, which starts every job of the sweep at once, the cores (one thread
+    each); else 1 (a single run, the basic launcher's one job after another, and SLURM and ray
+    jobs, each of which gets its own CPUs)."""
     mode = hydra_cfg.get("mode")
     launcher = hydra_cfg.get("launcher")
     target = str(launcher.get("_target_", "")) if launcher is not None else ""
-    if getattr(mode, "name", mode) != "MULTIRUN" or "joblib" not in target.lower():
+    if getattr(mode, "name", mode) != "MULTIRUN":
+        return 1
+    if target.endswith("submitit_launcher.LocalLauncher"):
+        return available_cores()
+    if "joblib" not in target.lower():
         return 1
     n = launcher.get("n_jobs")
     if not isinstance(n, int) or n == 0:

@@ -174,6 +174,9 @@ def test_threads_auto_is_the_jobs_share_of_the_cores(monkeypatch):
     assert concurrent_jobs(hydra("MULTIRUN", _target_=joblib, n_jobs=4)) == 4
     assert concurrent_jobs(hydra("MULTIRUN", _target_=joblib, n_jobs=-1)) == 8  # all cores
     assert concurrent_jobs(hydra("MULTIRUN", _target_=joblib, n_jobs=-3)) == 6
+    submitit = "hydra_plugins.hydra_submitit_launcher.submitit_launcher."
+    assert concurrent_jobs(hydra("MULTIRUN", _target_=submitit + "LocalLauncher")) == 8
+    assert concurrent_jobs(hydra("MULTIRUN", _target_=submitit + "SlurmLauncher")) == 1
 
 
 def test_a_run_uses_its_threads_and_starts_its_processes_on_one(monkeypatch):
