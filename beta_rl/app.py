@@ -17,9 +17,11 @@ import logging
 import os
 import shutil
 import signal
+import string
 import sys
 import traceback
 from collections.abc import Iterator
+from importlib import resources
 from pathlib import Path
 
 import hydra
@@ -212,14 +214,55 @@ def _remove_new_sweep_dir() -> None:
             shutil.rmtree(new)
 
 
+def config_groups() -> str:
+    """The app's config groups and their options, one ``group: a, b, c`` line each, sorted, as
+    Hydra's ``$APP_CONFIG_GROUPS`` lists them, read from the packaged ``conf/`` folder: Hydra
+    builds its list by loading its config repository afresh for every group it looks at, most
+    of the time ``beta-rl --help`` took."""
+    root = resources.files(CONFIG_PACKAGE)
+    lines = []
+    for group in sorted(p for p in root.iterdir() if p.is_dir() and p.name != "hydra"):
+        options = sorted(
+            f.name[: -len(".yaml")] for f in group.iterdir() if f.name.endswith(".yaml")
+        )
+        if options:
+            lines.append(f"{group.name}: {', '.join(options)}")
+    return "".join(f"{line}\n" for line in lines)
+
+
+def app_help(overrides: list[str]) -> str:
+    """``beta-rl --help [OVERRIDES]``: ``conf/hydra/help/beta_rl.yaml``'s template filled in as
+    Hydra's ``app_help`` fills it (the config composed with the overrides, its hydra part
+    removed), with the groups from :func:`config_groups`."""
+    from hydra import compose, initialize_config_module
+
+    with initialize_config_module(CONFIG_PACKAGE, version_base=None):
+        cfg = compose("config", overrides=overrides, return_hydra_config=True)
+    template = cfg.hydra.help.template
+    with open_dict(cfg):
+        del cfg["hydra"]
+    return string.Template(template).substitute(
+        FLAGS_HELP="",  # unused by the template; Hydra's --hydra-help shows its flags
+        HYDRA_CONFIG_GROUPS="",
+        APP_CONFIG_GROUPS=config_groups(),
+        CONFIG=OmegaConf.to_yaml(cfg),
+    )
+
+
 def main() -> None:
     """Run the Hydra app on ``sys.argv`` (:func:`beta_rl.cli.main`, which handles the signals)."""
     global _NEW_SWEEP_DIR
     _FAILED_JOBS.clear()
     _NEW_SWEEP_DIR = None
+    args = sys.argv[1:]
     app = hydra.main(version_base=None, config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config")
     try:
         with _hydra_errors_raised():
+            if {"--help", "-h"} & set(args) and all(
+                a in ("--help", "-h") or "=" in a for a in args
+            ):
+                print(app_help([a for a in args if a not in ("--help", "-h")]))
+                return
             app(run)()
     except HYDRA_USER_ERRORS as err:
         _remove_new_sweep_dir()

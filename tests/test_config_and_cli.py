@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 from omegaconf import OmegaConf
 
@@ -217,3 +219,24 @@ def test_hydras_errors_become_one_line_and_leave_no_directory(main, tmp_path, ar
     lines = [x for x in result.stderr.splitlines() if x.strip()]
     assert len(lines) == 1 and lines[0].startswith(f"beta-rl: error: {line}"), result.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("overrides", [[], ["algo=trpo", "env=hopper"]], ids=["default", "trpo"])
+def test_help_is_what_hydras_own_help_prints(capsys, monkeypatch, overrides):
+    """``beta-rl --help`` fills the help template itself (Hydra reloads its config repository
+    for each group it lists): the text is Hydra's ``app_help`` output, character for character."""
+    import hydra
+
+    from beta_rl import app
+
+    monkeypatch.setattr(sys, "argv", ["beta-rl", "--help", *overrides])
+    hydras = hydra.main(version_base=None, config_path="pkg://beta_rl.conf", config_name="config")
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:  # Hydra exits after printing the help
+        hydras(app.run)()
+    assert exit_.value.code in (None, 0)
+    expected = capsys.readouterr().out
+    app.main()
+    ours = capsys.readouterr().out
+    assert ours == expected and "== Configuration groups (GROUP=OPTION) ==" in ours
+    assert f"dist: {', '.join(group_options('dist'))}" in ours.splitlines()
