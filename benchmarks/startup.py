@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import resource
 import signal
 import statistics
 import subprocess
@@ -95,15 +96,28 @@ def python(checkout: Path) -> str:
     return str(checkout / ".venv" / "bin" / "python")
 
 
-def timed(args: list[str], cwd: Path, env: dict[str, str]) -> tuple[float, int, str]:
+def timed(args: list[str], cwd: Path, env: dict[str, str]) -> tuple[float, float, int, str]:
+    """Wall and CPU seconds (user + system, the command and its children), exit code, output."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     done = subprocess.run(args, cwd=cwd, capture_output=True, text=True, env=env, timeout=600)
-    return time.perf_counter() - t, done.returncode, done.stdout + done.stderr
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+    return wall, cpu, done.returncode, done.stdout + done.stderr
 
 
-def first_frame(checkout: Path, cwd: Path, env: dict[str, str]) -> float:
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process so far (Linux /proc): on a loaded machine,
+    closer than the wall time to what the work takes on a quiet one."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def first_frame(checkout: Path, cwd: Path, env: dict[str, str]) -> tuple[float, float]:
     """Launch to the first row of ``metrics.csv``: start-up, one collected batch of the 32
-    Pendulum copies and its update. The run is then killed (with its process group)."""
+    Pendulum copies and its update; wall and CPU seconds. The run is then killed (with its
+    process group)."""
     run = Path(tempfile.mkdtemp(dir=cwd))
     args = [
         *command(checkout),
@@ -127,7 +141,7 @@ def first_frame(checkout: Path, cwd: Path, env: dict[str, str]) -> float:
     try:
         while time.perf_counter() - t < 300:
             if metrics.exists() and "train/frames" in metrics.read_text():
-                return time.perf_counter() - t
+                return time.perf_counter() - t, cpu_seconds(proc.pid)
             if proc.poll() is not None:
                 raise RuntimeError(f"{args} exited with {proc.returncode} before its first frame")
             time.sleep(0.01)
@@ -169,11 +183,12 @@ def main() -> None:
         for _ in range(args.repeats):  # interleaved: both checkouts see the same machine
             for label, checkout in checkouts.items():
                 for case, extra in cases.items():
-                    dt, code, out = timed([*command(checkout), *extra], cwd, env)
+                    dt, cpu, code, out = timed([*command(checkout), *extra], cwd, env)
                     expected = 0 if extra == ["--help"] else 2
                     if code != expected:
                         raise RuntimeError(f"{label} {extra}: exit {code}: {out[-2000:]}")
                     results.setdefault(f"{label}: beta-rl {case}", []).append(dt)
+                    results.setdefault(f"{label}: beta-rl {case}, CPU s", []).append(cpu)
                 script = IMPORTS.format(heavy=HEAVY)
                 out = subprocess.run(
                     [python(checkout), "-c", script],
@@ -187,9 +202,10 @@ def main() -> None:
                 results.setdefault(name, []).append(float(out[0]))
                 notes[name] = out[1]
                 if not args.skip_run:
-                    results.setdefault(f"{label}: launch to first logged iteration", []).append(
-                        first_frame(checkout, cwd, env)
-                    )
+                    wall, cpu = first_frame(checkout, cwd, env)
+                    name = f"{label}: launch to first logged iteration"
+                    results.setdefault(name, []).append(wall)
+                    results.setdefault(f"{name}, CPU s of the process", []).append(cpu)
                 for threads in ("default", "1"):
                     run_env = env if threads == "default" else {**env, "OMP_NUM_THREADS": "1"}
                     out = subprocess.run(
@@ -213,8 +229,8 @@ def main() -> None:
                 check=True,
             ).stdout.split()
             for threads, value in zip((1, 2), out, strict=True):
-                results.setdefault(f"RBF 10 × 400 forward, {threads} thread(s)", []).append(
-                    float(value)
+                results.setdefault(f"RBF 10 × 400 forward, {threads} thread(s), ms", []).append(
+                    1e3 * float(value)
                 )
     load = os.getloadavg()
     print(f"busy processes: {args.load}; load average after: {load[0]:.2f} {load[1]:.2f}")
