@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import csv
 import errno
+import importlib.util
+import json
 import math
 import netrc
 import os
@@ -34,11 +36,13 @@ from torchrl.record.loggers import TensorboardLogger
 
 from beta_rl.errors import ConfigError, DiskFull
 
-__all__ = ["LOGGERS", "RunLogger", "check_logger", "read_metrics", "run_tags"]
+__all__ = ["LOGGERS", "RunLogger", "check_logger", "read_metrics", "run_tags", "write_summary"]
 
 LOGGERS = ("wandb", "csv", "tensorboard", "none")
 WANDB_MODES = ("offline", "online", "disabled")
 CSV_NAME = "metrics.csv"
+SUMMARY = "summary.json"  # written last: the mark that a run ended, with its final metrics
+LAST_EVALS = 3  # the final return: the mean of the last this many evaluations
 
 
 class RunLogger:
@@ -201,6 +205,11 @@ def check_logger(cfg: DictConfig) -> None:
                 "(pip install tensorboard); allowed here: wandb, csv, none"
             ) from None
     if backend == "wandb":
+        if importlib.util.find_spec("wandb") is None:
+            raise ConfigError(
+                "logger=wandb: the wandb package is not installed (pip install 'beta-rl[wandb]'); "
+                "allowed here: csv, tensorboard, none"
+            )
         mode = cfg.get("mode", "offline")
         if mode not in WANDB_MODES:
             raise ConfigError(f"logger.mode={mode}; allowed: {', '.join(WANDB_MODES)}")
@@ -289,3 +298,23 @@ def read_metrics(run_dir: str | os.PathLike[str]) -> dict[str, list[tuple[int, f
         for row in csv.DictReader(f):
             series.setdefault(row["metric"], []).append((int(row["frames"]), float(row["value"])))
     return series
+
+
+def write_summary(run_dir: str | Path, result: dict) -> Path:
+    """Write ``summary.json`` (atomically): the run's final metrics, and the mark that it ended.
+
+    ``result`` is what ``beta_rl.train.train`` returns (``final_return``, ``frames``,
+    ``wall_time``, ...); the mean of the last :data:`LAST_EVALS` evaluations is added as
+    ``final``.
+    """
+    run_dir = Path(run_dir)
+    evals = [v for _, v in read_metrics(run_dir).get("eval/return", [])][-LAST_EVALS:]
+    summary = {
+        **{k: v for k, v in result.items() if k != "run_dir"},
+        "final": sum(evals) / len(evals) if evals else None,
+    }
+    out = run_dir / SUMMARY
+    partial = out.with_name(out.name + ".partial")
+    partial.write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    os.replace(partial, out)
+    return out

@@ -3,6 +3,7 @@ algorithm that ``algo._target_`` names), summarize."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import random
 import re
@@ -20,9 +21,10 @@ from beta_rl import runlock
 from beta_rl.checkpoint import check_resumable, load_checkpoint, load_newest
 from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
-from beta_rl.loggers import CSV_NAME, LOGGERS, RunLogger, check_logger
+from beta_rl.loggers import CSV_NAME, LOGGERS, RunLogger, check_logger, write_summary
 from beta_rl.models import MODELS
 from beta_rl.policies import action_bounds, validate_dist
+from beta_rl.threads import intra_op_threads, job_threads
 from beta_rl.trainers import loop
 from beta_rl.trainers.checks import get, integer, number
 from beta_rl.trainers.common import GracefulStop
@@ -43,6 +45,7 @@ def validate(cfg: DictConfig) -> None:
     integer(cfg, "log_interval_frames", 1)
     integer(cfg, "eval.interval_frames", 1)
     integer(cfg, "eval.episodes", 1)
+    job_threads(get(cfg, "threads"))
     device = get(cfg, "device")
     if not isinstance(device, str) or not _DEVICE.match(device):
         raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
@@ -151,8 +154,9 @@ def _requeued(run_dir: Path) -> bool:
     return restarts.isdigit() and int(restarts) > 0 and holds_a_run(run_dir)
 
 
-def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
-    """Train one configuration and write its metrics, learning curve and summary to ``run_dir``.
+def train(cfg: DictConfig, run_dir: str | Path, jobs: int = 1) -> dict[str, Any]:
+    """Train one configuration and write its metrics, learning curve and summary to ``run_dir``;
+    ``jobs`` launched jobs run at once on this machine (``threads=auto`` takes a share).
 
     Returns:
         ``final_return`` (the last deterministic evaluation), ``frames``, ``wall_time`` (s) and
@@ -164,12 +168,14 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     auto = cfg.get("resume") == "auto"
     try:
         state = preflight(cfg, run_dir)
-        return _train(cfg, run_dir, state, auto)
+        return _train(cfg, run_dir, state, auto, jobs)
     finally:
         runlock.release(run_dir)
 
 
-def _train(cfg: DictConfig, run_dir: Path, state: dict[str, Any] | None, auto: bool):
+def _train(
+    cfg: DictConfig, run_dir: Path, state: dict[str, Any] | None, auto: bool, jobs: int
+) -> dict[str, Any]:
     device = resolve_device(cfg.device)
     seed_everything(int(cfg.seed))
     name = f"{cfg.algo.name}-{cfg.dist.name}-{cfg.env.name}-s{cfg.seed}"
@@ -198,14 +204,15 @@ def _train(cfg: DictConfig, run_dir: Path, state: dict[str, Any] | None, auto: b
     # SIGINT/SIGTERM (and submitit's SIGUSR2) stop the loop at the end of an iteration, with a
     # checkpoint there; the loggers are flushed and closed (wandb's offline run finished) before
     # Stopped reaches cli.py.
-    with GracefulStop() as stop:
+    with GracefulStop() as stop, intra_op_threads(job_threads(cfg.threads, jobs)):
         try:
             result = loop.train(cfg, device, logger, run_dir, state, stop)
         finally:
             logger.close()
-    from beta_rl.report import plot_learning_curve, write_summary
+    if importlib.util.find_spec("matplotlib") is not None:  # the beta-rl[report] extra
+        from beta_rl.report.figures import plot_learning_curve
 
-    plot_learning_curve(run_dir, title=name)
+        plot_learning_curve(run_dir, title=name)
     result = {**result, "wall_time": time.perf_counter() - start, "run_dir": str(run_dir)}
     write_summary(run_dir, result)  # last: the mark that the run ended
     return result

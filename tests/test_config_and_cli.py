@@ -1,7 +1,9 @@
-"""Config composition, validation and the command line (``cli.main`` in this process; the
-installed command once, with the default logger)."""
+"""Config composition, validation and the command line (``cli.main``, the checkout's thin entry to
+:func:`beta_rl.cli.main`, in this process; the installed command once, with the default logger)."""
 
 from __future__ import annotations
+
+import sys
 
 import pytest
 from omegaconf import OmegaConf
@@ -34,6 +36,7 @@ def test_defaults_are_the_papers_settings():
     assert cfg.algo.gamma == 0.995 and cfg.algo.entropy_coeff == 0.001  # thesis §4
     assert cfg.algo.rbf.components * len(cfg.algo.rbf.bandwidths) == 400  # §4.1
     assert cfg.device == "auto"
+    assert cfg.threads == "auto"  # the job's share of the cores (beta_rl/threads.py)
 
 
 @pytest.mark.parametrize(
@@ -50,6 +53,8 @@ def test_defaults_are_the_papers_settings():
         ("algo.normalize_advantage=1", "algo.normalize_advantage=1: must be true or false"),
         ("eval.episodes=0", "eval.episodes=0: must be an integer >= 1"),
         ("logger.backend=mlflow", "logger.backend=mlflow; allowed: wandb, csv, tensorboard, none"),
+        ("threads=0", "threads=0: must be an integer >= 1 or auto"),
+        ("threads=two", "threads=two: must be an integer >= 1 or auto"),
     ],
 )
 def test_bad_values_raise_one_line_errors(override, message):
@@ -214,3 +219,24 @@ def test_hydras_errors_become_one_line_and_leave_no_directory(main, tmp_path, ar
     lines = [x for x in result.stderr.splitlines() if x.strip()]
     assert len(lines) == 1 and lines[0].startswith(f"beta-rl: error: {line}"), result.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("overrides", [[], ["algo=trpo", "env=hopper"]], ids=["default", "trpo"])
+def test_help_is_what_hydras_own_help_prints(capsys, monkeypatch, overrides):
+    """``beta-rl --help`` fills the help template itself (Hydra reloads its config repository
+    for each group it lists): the text is Hydra's ``app_help`` output, character for character."""
+    import hydra
+
+    from beta_rl import app
+
+    monkeypatch.setattr(sys, "argv", ["beta-rl", "--help", *overrides])
+    hydras = hydra.main(version_base=None, config_path="pkg://beta_rl.conf", config_name="config")
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:  # Hydra exits after printing the help
+        hydras(app.run)()
+    assert exit_.value.code in (None, 0)
+    expected = capsys.readouterr().out
+    app.main()
+    ours = capsys.readouterr().out
+    assert ours == expected and "== Configuration groups (GROUP=OPTION) ==" in ours
+    assert f"dist: {', '.join(group_options('dist'))}" in ours.splitlines()

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
@@ -22,12 +21,12 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from beta_rl.loggers import read_metrics
+from beta_rl.loggers import SUMMARY, read_metrics
 
 #: A run's final return: the mean of its last this many evaluations within the budget.
 LAST = 3
 #: The completion marker a run writes when it ends, with its final metrics.
-SUMMARY = "summary.json"
+
 #: The completion marker of runs written before :data:`SUMMARY` existed.
 OLD_MARKER = "learning_curve.png"
 CSV_HEADER = ["algo", "env", "dist", "seed", "frames", "value", "overrides"]
@@ -47,25 +46,6 @@ class Curve:
     values: np.ndarray
     threshold: float | None = None  # the run config's experiment.thresholds.<env>, if any
     overrides: dict[str, str] = field(default_factory=dict)  # what the label is made from
-
-
-def write_summary(run_dir: str | Path, result: dict) -> Path:
-    """Write ``summary.json`` (atomically): the run's final metrics, and the mark that it ended.
-
-    ``result`` is what ``beta_rl.train.train`` returns (``final_return``, ``frames``,
-    ``wall_time``, ...); the mean of the last :data:`LAST` evaluations is added as ``final``.
-    """
-    run_dir = Path(run_dir)
-    evals = read_metrics(run_dir).get("eval/return", [])
-    summary = {
-        **{k: v for k, v in result.items() if k != "run_dir"},
-        "final": float(np.mean([v for _, v in evals[-LAST:]])) if evals else None,
-    }
-    out = run_dir / SUMMARY
-    partial = out.with_name(out.name + ".partial")
-    partial.write_text(json.dumps(summary, indent=1, default=float) + "\n")
-    os.replace(partial, out)
-    return out
 
 
 def finished(run: Path) -> bool:
