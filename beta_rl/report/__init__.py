@@ -7,6 +7,7 @@ rule; ``tuning`` is the tuning protocol's table; ``cli`` is the ``beta-rl-report
 
 from __future__ import annotations
 
+from beta_rl.loggers import write_summary
 from beta_rl.report.cli import main
 from beta_rl.report.figures import plot_learning_curve
 from beta_rl.report.runs import (
@@ -18,7 +19,6 @@ from beta_rl.report.runs import (
     load_curves,
     preset_thresholds,
     sweep_curves,
-    write_summary,
 )
 from beta_rl.report.stats import (
     Group,
