@@ -207,15 +207,15 @@ def segments(
 def test_sdn_baseline_has_zero_mean_advantage(dist):
     loss, actor = tiny_loss(dist, num_samples=20_000)
     td = segments(actor, batch=3, steps=1)
-    obs = td.select("observation")
+    obs = [td["observation"]]
     with torch.no_grad():
-        dist_ = actor.get_dist(obs.copy())
-        actions = dist_.sample((20_000,))
-        q_tilde, value, _ = loss.dueling_q(obs, actions, dist_)
-        advantages = loss._advantage(obs, actions)
-    gap = (q_tilde - value).mean(0)
-    assert advantages.std(0).min() > 1e-3  # A(s, ·) varies over actions
-    assert gap.abs().max() < 0.05 * advantages.std(0).min() + 1e-4
+        dist_ = actor.get_dist(td.select("observation").copy())
+        samples = dist_.sample((20_000,))
+        actions = dist_.sample((20_000,))  # fresh actions a ~ π: E[Q̃(s, a)] = V(s)
+        adv, adv_mean = loss.advantages(obs, torch.cat([samples, actions]), 20_000)
+    gap = (adv - adv_mean).mean(0)  # Q̃(s, a) − V(s), averaged over a
+    assert adv.std(0).min() > 1e-3  # A(s, ·) varies over actions
+    assert gap.abs().max() < 0.05 * adv.std(0).min() + 1e-4
 
 
 @pytest.mark.parametrize("dist", ["beta", "gaussian", "tanh_normal", "truncated_normal"])
@@ -276,7 +276,8 @@ def test_average_policy_network_follows_with_soft_updates():
         elif current.is_floating_point() and current.requires_grad:
             assert not torch.allclose(target, current), key  # 1.0 apart before, 0.99 now
     obs = TensorDict({"observation": torch.randn(8, 3)}, [8])
-    assert not torch.allclose(loss._stats(obs, average=True)["alpha"], loss._stats(obs)["alpha"])
+    average, current = loss.policy_statistics(obs, average=True), loss.policy_statistics(obs)
+    assert not torch.allclose(average["alpha"], current["alpha"])
 
 
 def test_loss_keys_can_be_renamed():

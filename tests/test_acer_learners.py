@@ -70,7 +70,7 @@ def test_two_learners_train_one_model_to_the_budget_and_checkpoint_each_replay(t
     assert state["replay"] is None and len(state["learners"]) == 2
     batches = []
     for blob in state["learners"]:
-        learner = torch.load(io.BytesIO(blob), weights_only=False)
+        learner = torch.load(io.BytesIO(blob), weights_only=True)
         assert learner["replay"] is not None and learner["rng"]
         batches.append(learner["batches"])
     assert sum(batches) >= 15 and min(batches) > 0  # both learned, each from its own replay
@@ -98,7 +98,7 @@ def test_the_replay_start_counts_the_frames_of_all_learners(tmp_path):
 
 
 def learner_updates(state) -> list[int]:
-    return [torch.load(io.BytesIO(b), weights_only=False)["updates"] for b in state["learners"]]
+    return [torch.load(io.BytesIO(b), weights_only=True)["updates"] for b in state["learners"]]
 
 
 def test_a_nan_in_a_learner_stops_the_run_naming_the_iteration(tmp_path):

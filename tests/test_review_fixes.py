@@ -20,7 +20,7 @@ from torchrl.modules import TanhNormal, TruncatedNormal, ValueOperator
 from beta_rl import distributions
 from beta_rl.distributions import ScaledBeta
 from beta_rl.models import RunningNorm
-from beta_rl.objectives import acer, trpo
+from beta_rl.objectives import acer, acer_kernels, trpo
 from beta_rl.objectives.acer import retrace_targets
 from beta_rl.objectives.trpo import TRPOLoss
 from beta_rl.policies import make_actor
@@ -160,7 +160,8 @@ def test_trpo_entropy_bonus_of_tanh_normal_has_the_gradient_of_the_entropy(loc, 
 
 def test_one_entropy_helper_serves_trpo_and_acer():
     policy_entropy = distributions.policy_entropy
-    assert trpo.policy_entropy is policy_entropy and acer.policy_entropy is policy_entropy
+    assert trpo.policy_entropy is policy_entropy
+    assert acer_kernels.policy_entropy is policy_entropy  # ACERLoss's terms
     assert not hasattr(trpo, "_entropy") and not hasattr(acer, "_entropy")
     # Analytic where the distribution has an entropy ...
     a = torch.tensor([[2.0, 3.0]])
@@ -334,8 +335,9 @@ def test_acer_trust_region_uses_the_exact_kl_of_the_truncated_normal():
     td = acer_segments(actor)
     first, second = loss(td)["kl_average"].item(), loss(td)["kl_average"].item()
     obs = td.select("observation")
-    avg = actor.build_dist_from_params(loss._stats(obs, average=True))
-    exact = kl_divergence(avg, actor.build_dist_from_params(loss._stats(obs))).mean().item()
+    avg = actor.build_dist_from_params(loss.policy_statistics(obs, average=True))
+    current = actor.build_dist_from_params(loss.policy_statistics(obs))
+    exact = kl_divergence(avg, current).mean().item()
     assert first == second == pytest.approx(exact, rel=1e-6)
     assert exact > 1e-3
 

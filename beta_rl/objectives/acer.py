@@ -16,6 +16,8 @@ Q̃(s, a) = V(s) + A(s, a) − (1/n)·Σᵢ A(s, uᵢ), uᵢ ~ π(·|s).
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -25,14 +27,16 @@ from tensordict.nn import (
     ProbabilisticTensorDictSequential,
     TensorDictModule,
     TensorDictParams,
+    TensorDictSequential,
 )
 from tensordict.utils import NestedKey
-from torch import distributions as D
+from torch import nn
 from torchrl.objectives import LossModule
 
-from beta_rl.distributions import policy_entropy, policy_kl
+from beta_rl.objectives.acer_kernels import policy_terms
 
 __all__ = [
+    "OUT_KEYS",
     "ACERLoss",
     "retrace_targets",
     "truncated_importance_weights",
@@ -141,19 +145,32 @@ class ACERLoss(LossModule):
 
     The policy gradient per step (Algorithm 3):
     g = min(c, ρ)·∇_φ log π(a|φ)·(Q^opc − V) + [1 − c/ρ′]₊·(Q̃(s, a′) − V)·∇_φ log π(a′|φ)
-    + c_H·∇_φ H[π], with a′ ~ π, ρ′ = π(a′)/μ(a′). Importance ratios use the behaviour
-    distribution μ rebuilt from the statistics stored at collection time and its stored
-    log-prob, never the current policy.
+    + c_H·∇_φ H[π], with a′ ~ π, ρ′ = π(a′)/μ(a′); k = ∇_φ KL(π_avg‖π_φ). Importance ratios use
+    the behaviour distribution μ rebuilt from the statistics stored at collection time and its
+    stored log-prob, never the current policy.
+
+    The work is done by :meth:`core`, a function of the batch's tensors (:meth:`tensors`) that
+    calls the networks as the plain modules inside the ``TensorDictModule``\\ s (the very
+    ``Parameter`` objects of ``*_network_params``), with few and large calls: V(s_t) and
+    V(s_{t+1}) in one call (vector observations), A(s, ·) of [u₁..uₙ, a, a′] in one call (its
+    encoder once per state), Q^ret and Q^opc in one Retrace evaluation, g and k from
+    :mod:`~beta_rl.objectives.acer_kernels` (closed forms for ScaledBeta and BoundedNormal, else
+    one ``autograd.grad`` through the distributions). ``torch.func.functional_call`` over
+    :attr:`functional_module` runs the same core with other parameter tensors (the trainer's
+    compiled update).
 
     The average policy network is the loss's target actor (``target_actor_network_params``);
     update it with ``torchrl.objectives.SoftUpdate(loss, eps=0.995)`` after each step
-    (φ_avg ← α·φ_avg + (1 − α)·φ), then :meth:`sync_average_buffers`.
+    (φ_avg ← α·φ_avg + (1 − α)·φ; the buffers are not averaged), and call
+    :meth:`sync_average_buffers` when the running observation statistics change.
 
     Args:
-        actor_network: a ``ProbabilisticActor`` whose output keeps its distribution statistics.
-        value_network: V(s), writing ``state_value``.
-        advantage_network: A(s, a), reading the observation and ``action``, writing
-            ``advantage``; it must accept any leading batch shape.
+        actor_network: a ``ProbabilisticActor`` of one ``TensorDictModule`` writing the
+            distribution statistics from the observation keys, then the distribution module.
+        value_network: V(s), a ``TensorDictModule`` reading the observation keys, writing
+            ``state_value``.
+        advantage_network: A(s, a), a ``TensorDictModule`` reading the observation keys then
+            ``action``, writing ``advantage``; it must accept any leading batch shape.
         gamma: discount (0.995, thesis §4).
         lmbda: λ of the Retrace traces (1).
         truncation: c, the importance-weight truncation (10; the thesis author used 5).
@@ -161,6 +178,11 @@ class ACERLoss(LossModule):
         num_samples: n, the actions uᵢ ~ π of the SDN baseline.
         entropy_coeff: entropy bonus (0.001, thesis §4).
         use_opc: use Q^opc (ratio 1) instead of Q^ret in the policy gradient (the paper does).
+        closed_form: compute g and k in closed form where the distribution has one (False:
+            through the distribution objects and ``autograd.grad``, for every distribution).
+
+    Raises:
+        ValueError: for networks of another layout.
     """
 
     @dataclass
@@ -201,6 +223,7 @@ class ACERLoss(LossModule):
         num_samples: int = 5,
         entropy_coeff: float = 0.001,
         use_opc: bool = True,
+        closed_form: bool = True,
     ) -> None:
         super().__init__()
         if num_samples < 1:
@@ -215,16 +238,65 @@ class ACERLoss(LossModule):
         self.num_samples = num_samples
         self.entropy_coeff = entropy_coeff
         self.use_opc = use_opc
-        dist_module = [
-            m for m in actor_network.modules() if isinstance(m, ProbabilisticTensorDictModule)
-        ][-1]
+        dist_module, stat_module = self._layout(actor_network, value_network, advantage_network)
         self._stat_keys = list(dist_module.in_keys)
+        self._obs_keys = list(actor_network.in_keys)
+        self._split_value = len(self._obs_keys) > 1  # an image entry beside the vector
+        self._stat_index = [list(stat_module.out_keys).index(k) for k in self._stat_keys]
+        # the plain modules (not registered again: they are the networks' own)
+        self.__dict__["_policy"] = stat_module.module
+        self.__dict__["_value"] = value_network.module
+        self.__dict__["_advantage"] = advantage_network.module
+        self._policy_prefix = next(
+            n for n, m in actor_network.named_modules() if m is stat_module.module
+        )
+        dist_args = [k[-1] if isinstance(k, tuple) else k for k in dist_module.dist_keys]
+        self.__dict__["_terms"], self.closed_form = policy_terms(
+            dist_module.distribution_class,
+            dist_args,
+            dict(dist_module.distribution_kwargs or {}),
+            closed_form,
+        )
         self._buffer_keys = [tuple(n.split(".")) for n, _ in actor_network.named_buffers()]
         missing = [
             k for k in self._buffer_keys if k not in self.actor_network_params.keys(True, True)
         ]
         if missing:  # the functional copy must mirror the module's names
             raise RuntimeError(f"ACERLoss: buffers {missing} not found in the actor's parameters")
+
+    @staticmethod
+    def _layout(actor, value, advantage):
+        """The actor's distribution module and statistics module; ValueError for networks that
+        do not have the layout :meth:`core` calls."""
+        dist_modules = [m for m in actor.modules() if isinstance(m, ProbabilisticTensorDictModule)]
+        stat_modules = [
+            m
+            for m in actor.modules()
+            if isinstance(m, TensorDictModule)
+            and not isinstance(m, (ProbabilisticTensorDictModule, TensorDictSequential))
+            and dist_modules
+            and set(dist_modules[-1].in_keys) <= set(m.out_keys)
+        ]
+        obs = list(actor.in_keys)
+        ok = (
+            len(dist_modules) == 1
+            and len(stat_modules) == 1
+            and list(stat_modules[0].in_keys) == obs
+            and isinstance(value, TensorDictModule)
+            and isinstance(advantage, TensorDictModule)
+            and list(value.in_keys) == obs
+            and len(value.out_keys) == 1
+            and list(advantage.in_keys[:-1]) == obs
+            and len(advantage.out_keys) == 1
+        )
+        if not ok:
+            raise ValueError(
+                "ACERLoss needs an actor of one TensorDictModule (observations → distribution "
+                "statistics) and its distribution, V reading the observations and A reading "
+                f"the observations then the action; got actor {actor}, value {value}, "
+                f"advantage {advantage}"
+            )
+        return dist_modules[0], stat_modules[0]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator: the Retrace targets are computed in forward
@@ -246,153 +318,229 @@ class ACERLoss(LossModule):
 
     @property
     def out_keys(self) -> list[str]:
-        return [
-            "loss_objective",
-            "loss_critic",
-            "policy_objective",
-            "kl_average",
-            "entropy",
-            "rho",
-            "rho_truncated",
-            "trust_region_active",
-            "q_retrace",
-        ]
+        return list(OUT_KEYS)
 
     @torch.no_grad()
     def sync_average_buffers(self) -> None:
         """Give the average policy the current buffers (the running observation statistics).
 
-        ``SoftUpdate`` averages every tensor of the target, buffers included; the average policy
-        network is an average of the policy's *parameters* (Wang et al. 2016, §3.3) and must
-        read observations as the current policy does, so call this after each soft update."""
-        # The target's entries are plain tensors, parameters and buffers alike: pick the
-        # buffers by their names in the actor module.
+        The average policy network is an average of the policy's *parameters* (Wang et al. 2016,
+        §3.3; ``SoftUpdate`` averages only the trained tensors) and must read observations as
+        the current policy does: call this whenever the statistics change."""
         source, target = self.actor_network_params, self.target_actor_network_params
         for key in self._buffer_keys:
             target[key].copy_(source[key])
 
-    # -- network calls ---------------------------------------------------------------------------
-    # The networks hold the very Parameter objects of ``*_network_params`` (convert_to_functional
-    # does not copy them), so they are called directly; only the average policy swaps its
-    # parameters in. Swapping costs about 0.5 ms a call, a quarter of a one-segment update.
-    def _stats(self, obs: TensorDictBase, average: bool = False) -> TensorDictBase:
-        if average:
-            with self.target_actor_network_params.to_module(self.actor_network):
-                out = self.actor_network.get_dist_params(obs.copy())
-        else:
-            out = self.actor_network.get_dist_params(obs.copy())
-        return out.select(*self._stat_keys)
+    # -- the networks as plain modules -----------------------------------------------------------
+    @property
+    def average_policy(self) -> nn.Module:
+        """A copy of the policy's statistics module whose tensors *are* the target tensors
+        (``target_actor_network_params``): what ``SoftUpdate`` and :meth:`sync_average_buffers`
+        write, it reads, with no parameter swap per call. Rebuilt after ``.to(...)``."""
+        average = self.__dict__.get("_cache_average_policy")
+        if average is None:
+            average = copy.deepcopy(self._policy).requires_grad_(False)
+            target = self.target_actor_network_params
+            for name, _ in [*self._policy.named_parameters(), *self._policy.named_buffers()]:
+                prefix, _, leaf = name.rpartition(".")
+                owner = average.get_submodule(prefix)
+                delattr(owner, leaf)
+                key = tuple(f"{self._policy_prefix}.{name}".split("."))
+                owner.register_buffer(leaf, target[key])
+            self.__dict__["_cache_average_policy"] = average
+        return average
 
-    def _value(self, obs: TensorDictBase) -> torch.Tensor:
-        return self.value_network(obs.copy())[self.tensor_keys.value].squeeze(-1)
+    @property
+    def functional_module(self) -> nn.Module:
+        """The policy, V and A as one module whose ``forward`` is :meth:`core`:
+        ``torch.func.functional_call`` on it runs the loss with the trained tensors given by name
+        (:meth:`trained_names`)."""
+        module = self.__dict__.get("_cache_functional_module")
+        if module is None:
+            module = _Core(self)
+            self.__dict__["_cache_functional_module"] = module
+        return module
 
-    def _advantage(self, obs: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        td = obs.expand(*action.shape[:-1]).copy()
-        td.set(self.tensor_keys.action, action)
-        return self.advantage_network(td)[self.tensor_keys.advantage].squeeze(-1)
+    def trained_parameters(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The trained tensors: the actor's, and the critics' (V and A)."""
+        actor = [p for p in self.actor_network_params.values(True, True) if p.requires_grad]
+        critic = [
+            p
+            for params in (self.value_network_params, self.advantage_network_params)
+            for p in params.values(True, True)
+            if p.requires_grad
+        ]
+        return actor, critic
 
-    def dueling_q(
-        self, obs: TensorDictBase, actions: torch.Tensor, dist: D.Distribution
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The stochastic dueling network: Q̃(s, a) = V(s) + A(s, a) − (1/n)·Σᵢ A(s, uᵢ) with n
-        fresh samples uᵢ ~ ``dist`` (Wang et al. 2016, §3.3).
+    def trained_names(self) -> list[str]:
+        """The names in :attr:`functional_module` of :meth:`trained_parameters`, in order."""
+        named = {id(p): n for n, p in self.functional_module.named_parameters()}
+        actor, critic = self.trained_parameters()
+        return [named[id(p)] for p in actor + critic]
 
-        Args:
-            obs: the observations, batch shape ``S``.
-            actions: actions of shape ``[*K, *S, d]`` (K: any leading sample dimensions).
-            dist: π(·|s) with batch shape ``S``.
+    def _statistics(self, module: nn.Module, obs: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        out = module(*obs)
+        return [out[i] for i in self._stat_index]
+
+    def policy_statistics(
+        self, observation: TensorDictBase, average: bool = False
+    ) -> TensorDictBase:
+        """The distribution statistics of the policy (or the average policy) at
+        ``observation``, as a TensorDict of the statistics keys."""
+        module = self.average_policy if average else self._policy
+        stats = self._statistics(module, [observation.get(k) for k in self._obs_keys])
+        return TensorDict(dict(zip(self._stat_keys, stats, strict=True)), observation.batch_size)
+
+    def advantages(
+        self, obs: Sequence[torch.Tensor], actions: torch.Tensor, num_samples: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stochastic dueling network's advantage terms (Wang et al. 2016, §3.3), in one
+        call of A: ``actions`` ``[n + K, *S, d]`` are n samples uᵢ ~ π followed by K actions.
 
         Returns:
-            ``(Q̃(s, a) [*K, *S], V(s) [*S], (1/n)·Σᵢ A(s, uᵢ) [*S])``.
+            ``(A(s, aₖ) [K, *S], (1/n)·Σᵢ A(s, uᵢ) [*S])``; Q̃(s, aₖ) = V(s) + the first − the
+            second.
         """
-        with torch.no_grad():
-            samples = dist.sample((self.num_samples,))
-        value = self._value(obs)
-        adv_mean = self._advantage(obs, samples).mean(0)
-        return value + self._advantage(obs, actions) - adv_mean, value, adv_mean
+        adv = self._advantage(*obs, actions).squeeze(-1)
+        return adv[num_samples:], adv[:num_samples].mean(0)
 
     # -- the loss --------------------------------------------------------------------------------
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def tensors(self, tensordict: TensorDictBase) -> tuple:
+        """The arguments of :meth:`core`, read from a batch of segments ``[..., T]``."""
         keys = self.tensor_keys
-        shape = tensordict.batch_size  # [..., T]
-        obs = tensordict.select(*self.actor_network.in_keys)
-        next_obs = tensordict["next"].select(*self.actor_network.in_keys)
-        action = tensordict[keys.action]
-        dim = action.shape[-1]
-
-        # π_φ with the statistics φ as leaves, so that g and k are gradients with respect to φ.
-        stats = self._stats(obs)
-        leaves = stats.detach().clone().requires_grad_(True)
-        phi_leaves = [leaves[key] for key in self._stat_keys]  # the order of g, k and φ below
-        dist = self.actor_network.build_dist_from_params(leaves)
-        # μ, from the statistics stored at collection time (detached: they are data).
-        behaviour = self.actor_network.build_dist_from_params(
-            tensordict.select(*self._stat_keys).detach()
+        nxt = tensordict.get("next")
+        shape = tensordict.batch_size
+        return (
+            [tensordict.get(k) for k in self._obs_keys],
+            [nxt.get(k) for k in self._obs_keys],
+            tensordict.get(keys.action),
+            tensordict.get(keys.sample_log_prob),
+            [tensordict.get(k) for k in self._stat_keys],
+            nxt.get(keys.reward).reshape(shape),
+            nxt.get(keys.terminated).reshape(shape),
+            nxt.get(keys.done).reshape(shape),
         )
 
-        log_pi = dist.log_prob(action)
-        with torch.no_grad():
-            a_prime = dist.sample()
-        log_pi_prime = dist.log_prob(a_prime)
-        with torch.no_grad():
-            rho = (log_pi - tensordict[keys.sample_log_prob].detach()).exp()
-            rho_prime = (log_pi_prime - behaviour.log_prob(a_prime)).exp()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return TensorDict(self.core(*self.tensors(tensordict)), batch_size=[])
 
-        q_tilde, value, adv_mean = self.dueling_q(obs, action, dist)
+    def core(
+        self,
+        obs: Sequence[torch.Tensor],
+        next_obs: Sequence[torch.Tensor],
+        action: torch.Tensor,
+        stored_log_prob: torch.Tensor,
+        behaviour: Sequence[torch.Tensor],
+        reward: torch.Tensor,
+        terminated: torch.Tensor,
+        done: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """:meth:`forward` over the batch's tensors (:meth:`tensors`): the ``loss_*`` entries
+        with their graphs, the diagnostics detached."""
+        shape = reward.shape
+        n = self.num_samples
+        dim = action.shape[-1]
+        stored_log_prob = stored_log_prob.detach()
+
+        stats = self._statistics(self._policy, obs)
+        terms = self._terms([s.detach() for s in stats])  # π_φ, φ held fixed
+        a_prime = terms.sample()
+        samples = terms.sample((n,))
+        log_pi, log_pi_prime = terms.log_prob(torch.stack([action, a_prime]))
         with torch.no_grad():
-            next_value = self._value(next_obs)
-            q_prime = value + self._advantage(obs, a_prime) - adv_mean
+            rho = (log_pi - stored_log_prob).exp()
+            rho_prime = (log_pi_prime - terms.behaviour_log_prob(behaviour, a_prime)).exp()
+
+        # V(s_t) and V(s_{t+1}) in one call for vector observations (the call's cost is its
+        # overhead); with an image the encoder's arithmetic dominates and V(s_{t+1}) runs
+        # without a graph, so that the backward pass skips it.
+        if self._split_value:
+            value = self._value(*obs).squeeze(-1)
+            with torch.no_grad():
+                next_value = self._value(*next_obs).squeeze(-1)
+        else:
+            both = [torch.cat([o, o2], 0) for o, o2 in zip(obs, next_obs, strict=True)]
+            values = self._value(*both).squeeze(-1)
+            value, next_value = values[: shape[0]], values[shape[0] :].detach()
+        actions = torch.cat([samples, action.unsqueeze(0), a_prime.unsqueeze(0)], 0)
+        adv, adv_mean = self.advantages(obs, actions, n)
+        q_tilde = value + adv[0] - adv_mean
+        with torch.no_grad():
+            q_prime = value + adv[1] - adv_mean
             v = value.detach()
             q_det = q_tilde.detach()
-            reward = tensordict["next", keys.reward].reshape(shape)
-            terminated = tensordict["next", keys.terminated].reshape(shape)
-            done = tensordict["next", keys.done].reshape(shape)
             traces = self.lmbda * rho.pow(1.0 / dim).clamp(max=1.0)
-            args = (reward, q_det, v, next_value)
-            q_ret = retrace_targets(*args, traces, terminated, done, gamma=self.gamma)
-            if self.use_opc:
-                ones = torch.ones_like(traces)
-                q_opc = retrace_targets(*args, ones, terminated, done, gamma=self.gamma)
+            if self.use_opc:  # Q^ret and Q^opc (unit traces) in one evaluation
+                two = (2, *shape)
+                targets = retrace_targets(
+                    reward.expand(two),
+                    q_det.expand(two),
+                    v.expand(two),
+                    next_value.expand(two),
+                    torch.stack([traces, torch.ones_like(traces)]),
+                    terminated.expand(two),
+                    done.expand(two),
+                    gamma=self.gamma,
+                )
+                q_ret, q_opc = targets[0], targets[1]
             else:
-                q_opc = q_ret
+                args = (reward, q_det, v, next_value, traces, terminated, done)
+                q_ret = q_opc = retrace_targets(*args, gamma=self.gamma)
             weight, correction = truncated_importance_weights(rho, rho_prime, self.truncation)
+            coeff = torch.stack([weight * (q_opc - v), correction * (q_prime - v)])
+            average = self._statistics(self.average_policy, obs)
 
-        # g: the gradient of the policy objective with respect to φ, per sample.
-        entropy = policy_entropy(dist)
-        objective = (
-            weight * log_pi * (q_opc - v)
-            + correction * (q_prime - v) * log_pi_prime
-            + self.entropy_coeff * entropy
-        )
-        # retain_graph: a distribution may share tensors built from φ between both graphs.
-        g = torch.autograd.grad(objective.sum(), phi_leaves, retain_graph=True)
-        # k: the gradient of KL(π_avg‖π_φ) with respect to φ.
-        with torch.no_grad():
-            avg = self.actor_network.build_dist_from_params(self._stats(obs, average=True))
-        kl = policy_kl(avg, dist)
-        k = torch.autograd.grad(kl.sum(), phi_leaves)
+        entropy = terms.entropy()
+        kl = terms.kl(average)
+        # g: the gradient of the policy objective with respect to φ; k: of KL(π_avg‖π_φ)
+        g, k = terms.gradients(coeff, self.entropy_coeff)
         g_flat, k_flat = torch.cat(g, -1), torch.cat(k, -1)
         z = trust_region_projection(g_flat, k_flat, self.delta)
-        phi = torch.cat([stats[key] for key in self._stat_keys], -1)
+        phi = torch.cat(stats, -1)
         loss_objective = -(phi * z).sum(-1).mean()
-
         value_target = rho.clamp(max=1.0) * (q_ret - q_det) + v
         loss_critic = (
             0.5 * (q_ret - q_tilde).pow(2).mean() + 0.5 * (value_target - value).pow(2).mean()
         )
         with torch.no_grad():
+            objective = (coeff * torch.stack([log_pi, log_pi_prime])).sum(0)
+            objective = objective + self.entropy_coeff * entropy
             active = ((k_flat * g_flat).sum(-1) > self.delta).float().mean()
-        return TensorDict(
-            {
-                "loss_objective": loss_objective,
-                "loss_critic": loss_critic,
-                "policy_objective": objective.detach().mean(),
-                "kl_average": kl.detach().mean(),
-                "entropy": entropy.detach().mean(),
-                "rho": rho.mean(),
-                "rho_truncated": (rho > self.truncation).float().mean(),
-                "trust_region_active": active,
-                "q_retrace": q_ret.mean(),
-            },
-            batch_size=[],
-        )
+        return {
+            "loss_objective": loss_objective,
+            "loss_critic": loss_critic,
+            "policy_objective": objective.mean(),
+            "kl_average": kl.mean(),
+            "entropy": entropy.mean(),
+            "rho": rho.mean(),
+            "rho_truncated": (rho > self.truncation).float().mean(),
+            "trust_region_active": active,
+            "q_retrace": q_ret.mean(),
+        }
+
+
+#: What :meth:`ACERLoss.forward` returns.
+OUT_KEYS = (
+    "loss_objective",
+    "loss_critic",
+    "policy_objective",
+    "kl_average",
+    "entropy",
+    "rho",
+    "rho_truncated",
+    "trust_region_active",
+    "q_retrace",
+)
+
+
+class _Core(nn.Module):
+    """The policy, V and A of an :class:`ACERLoss` as one module whose ``forward`` is the loss's
+    :meth:`~ACERLoss.core`, for ``torch.func.functional_call``."""
+
+    def __init__(self, loss: ACERLoss) -> None:
+        super().__init__()
+        self.policy, self.value, self.advantage = loss._policy, loss._value, loss._advantage
+        self.__dict__["_loss"] = loss  # not a submodule
+
+    def forward(self, *tensors):
+        return self._loss.core(*tensors)

@@ -21,26 +21,30 @@ import io
 import math
 import os
 import queue
+import random
 import signal
 import sys
 import time
 import traceback
+import warnings
 from collections import deque
+from collections.abc import Callable
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 import torch.multiprocessing as mp
 from omegaconf import DictConfig
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torch.func import functional_call, grad
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 
-from beta_rl.checkpoint import rng_state, set_rng_state
 from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.models import RunningNorm
-from beta_rl.objectives.acer import ACERLoss
-from beta_rl.objectives.acer_fast import ACERFastUpdate, trained_parameters
+from beta_rl.objectives.acer import OUT_KEYS, ACERLoss
 from beta_rl.policies import action_bounds, param_keys
 from beta_rl.trainers import checks, common
 from beta_rl.trainers.common import mlp_actor_critic, num_workers
@@ -48,6 +52,8 @@ from beta_rl.trainers.loop import Algorithm, Metrics
 
 __all__ = [
     "ACER",
+    "METRICS",
+    "ACERUpdate",
     "HogwildLearners",
     "build",
     "make_loss",
@@ -99,6 +105,192 @@ def make_loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
         use_opc=bool(algo.use_opc),
         **{key: float(algo[key]) for key in names},
     )
+
+
+#: The diagnostics of one update (:class:`ACERUpdate`): the loss's, without
+#: ``loss_objective`` (not the objective's value), then the two gradient norms.
+METRICS = (*(k for k in OUT_KEYS if k != "loss_objective"), "grad_norm_actor", "grad_norm_critic")
+
+
+class ACERUpdate:
+    """One ACER gradient step on a batch of segments: :class:`ACERLoss`, the gradient of
+    ``loss_objective + loss_critic``, ``clip_grad_norm_`` of the actor's and of the critics'
+    gradients apart (the critic's grows with the returns' scale and, clipped together, would
+    shrink the policy's step with it), the finiteness check, the optimizer's step and the
+    average policy network's ``SoftUpdate``.
+
+    With ``compile=True`` (and a loss whose terms have closed forms, ``loss.closed_form``; for
+    other distributions the flag is ignored) the loss and its gradient are one
+    ``torch.compile``'d graph: ``torch.func.grad`` over ``functional_call`` of the loss's
+    :attr:`~beta_rl.objectives.acer.ACERLoss.functional_module`, so the backward pass is traced
+    into it and no autograd graph runs. Random draws keep eager's generator (inductor's
+    ``fallback_random``), so it computes what the eager update computes. The first call
+    compiles, and each new batch shape compiles again; if the first compile fails (e.g. no C++
+    compiler), a warning says so and the eager update runs.
+
+    Args:
+        loss: the loss.
+        optimizer: over ``loss.trained_parameters()`` (the actor's, then the critics').
+        average: the ``SoftUpdate`` of ``loss``'s target actor.
+        max_grad_norm: the bound of each of the two gradient norms.
+        check: called with the losses and gradient norms (tensors) when one of them is not
+            finite, before the step; it should raise (the trainer's ``check_finite``). It
+            raises ``FloatingPointError`` if it does not.
+        compile: see above.
+    """
+
+    def __init__(
+        self,
+        loss: ACERLoss,
+        optimizer: torch.optim.Optimizer,
+        average: SoftUpdate,
+        *,
+        max_grad_norm: float,
+        check: Callable[[dict[str, torch.Tensor]], None] | None = None,
+        compile: bool = False,
+    ) -> None:
+        self.loss, self.optimizer, self.average = loss, optimizer, average
+        self.max_grad_norm = float(max_grad_norm)
+        self.check = check
+        self.actor_params, self.critic_params = loss.trained_parameters()
+        self.compiled = bool(compile) and loss.closed_form
+        self._compile_ran = False
+        if self.compiled:
+            self._names = loss.trained_names()
+            self._gradient = torch.compile(
+                self._loss_and_gradient, dynamic=False, options={"fallback_random": True}
+            )
+
+    def _loss_and_gradient(self, params: dict[str, torch.Tensor], tensors: tuple):
+        """The loss's outputs (detached) and the gradient of ``loss_objective + loss_critic``
+        with respect to ``params`` (the trained tensors by name), as one function."""
+
+        def total(values: dict[str, torch.Tensor]):
+            out = functional_call(self.loss.functional_module, values, tensors)
+            return out["loss_objective"] + out["loss_critic"], out
+
+        grads, out = grad(total, has_aux=True)(params)
+        return [grads[n] for n in self._names], {k: v.detach() for k, v in out.items()}
+
+    def _losses_and_grads(self, batch) -> dict[str, torch.Tensor]:
+        """The loss's outputs, their gradient left in each trained tensor's ``.grad``."""
+        params = self.actor_params + self.critic_params
+        if self.compiled:
+            named = {n: p.detach() for n, p in zip(self._names, params, strict=True)}
+            try:
+                grads, out = self._gradient(named, self.loss.tensors(batch))
+            except Exception as err:  # noqa: BLE001  (the compiler, not the maths)
+                if self._compile_ran:
+                    raise
+                first = str(err).splitlines()[0] if str(err) else ""
+                warnings.warn(
+                    f"ACER: algo.compile=true failed ({type(err).__name__}: {first}); using the "
+                    "eager update",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                self.compiled = False
+                return self._losses_and_grads(batch)
+            self._compile_ran = True
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g
+            return out
+        out = self.loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        (out["loss_objective"] + out["loss_critic"]).backward()
+        return out
+
+    def __call__(self, batch) -> dict[str, float]:
+        """One update; returns :data:`METRICS` as floats."""
+        out = self._losses_and_grads(batch)
+        clip = torch.nn.utils.clip_grad_norm_
+        actor_norm = clip(self.actor_params, self.max_grad_norm, foreach=True)
+        critic_norm = clip(self.critic_params, self.max_grad_norm, foreach=True)
+        values = torch.stack(
+            [out["loss_objective"].detach(), out["loss_critic"].detach(), actor_norm, critic_norm]
+        )
+        if not bool(torch.isfinite(values).all()):
+            names = ("loss_objective", "loss_critic", "grad_norm_actor", "grad_norm_critic")
+            named = dict(zip(names, values, strict=True))
+            if self.check is not None:
+                self.check(named)
+            raise FloatingPointError(f"ACER update: a non-finite value in {named}")
+        self.optimizer.step()
+        self.average.step()
+        metrics = torch.stack([out[k].detach() for k in METRICS[:-2]] + [actor_norm, critic_norm])
+        return dict(zip(METRICS, metrics.tolist(), strict=True))
+
+
+def make_optimizer(loss: ACERLoss, lr: float) -> torch.optim.Adam:
+    """One Adam for the whole network (policy, V and A), hence one ``algo.lr``: the fused
+    implementation (one kernel for every tensor), or the multi-tensor one where the device
+    has no fused Adam."""
+    actor, critic = loss.trained_parameters()
+    try:
+        return torch.optim.Adam(actor + critic, lr=lr, fused=True)
+    except RuntimeError:
+        return torch.optim.Adam(actor + critic, lr=lr, foreach=True)
+
+
+def share_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
+    """Give every parameter its Adam state now (zero moments and step count, as Adam's first
+    step would) and move it to shared memory, for Hogwild learners forked from this process:
+    they all update the same moments and step counts in place, and this process's optimizer
+    (and its ``state_dict``, which checkpoints save) holds them."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            state = optimizer.state[p]
+            if not state:
+                state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
+                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            for value in state.values():
+                if isinstance(value, torch.Tensor):
+                    value.share_memory_()
+
+
+def rng_tensors() -> dict[str, Any]:
+    """torch's, numpy's and Python's global RNG states as tensors and numbers (a learner's
+    state, loadable with ``torch.load(..., weights_only=True)``)."""
+    kind, key, pos, has_gauss, gauss = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": kind,
+            "key": torch.from_numpy(key.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "gauss": float(gauss),
+        },
+        "python": {
+            "version": version,
+            "internal": torch.tensor(internal, dtype=torch.int64),
+            "gauss_next": gauss_next,
+        },
+    }
+
+
+def set_rng_tensors(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_tensors` saved."""
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    key = n["key"].numpy().astype(np.uint32)
+    np.random.set_state((n["kind"], key, n["pos"], n["has_gauss"], n["gauss"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["internal"].tolist()), p["gauss_next"]))
+
+
+def to_bytes(value: Any) -> bytes:
+    """``torch.save`` into bytes (tensors, plain containers and numbers only)."""
+    buf = io.BytesIO()
+    torch.save(value, buf)
+    return buf.getvalue()
+
+
+def from_bytes(data: bytes) -> Any:
+    """What :func:`to_bytes` wrote, loaded with ``weights_only=True``."""
+    return torch.load(io.BytesIO(data), weights_only=True)
 
 
 class ACER(Algorithm):
@@ -155,22 +347,14 @@ class ACER(Algorithm):
         )
         probe.close()
         self.loss = make_loss(cfg, self.actor, value, advantage).to(device)
-        # TorchRL's target updater, registered with the loss; its step is the fast update's
-        # soft_update (the same lerp), so it is not called.
-        self.average = SoftUpdate(self.loss, eps=float(algo.average_decay))
-        self.actor_params, self.critic_params = trained_parameters(self.loss)
-        # One Adam for the whole network (policy, V and A), hence one algo.lr.
-        self.optim = torch.optim.Adam(self.actor_params + self.critic_params, lr=float(algo.lr))
+        self.optim = make_optimizer(self.loss, float(algo.lr))
         self.optimizers = {"optim": self.optim}
-        # The update (issue 19): ACERFastUpdate computes ACERLoss.forward's losses and gradients
-        # over plain tensors (tests/test_acer_fast.py: the same to 1e-5), then clipping, the NaN
-        # guard (check_finite, naming this iteration), Adam, the soft update and the buffer sync.
-        self.fast = ACERFastUpdate(
+        self.step = ACERUpdate(
             self.loss,
             self.optim,
-            average_decay=float(algo.average_decay),
+            SoftUpdate(self.loss, eps=float(algo.average_decay)),
             max_grad_norm=self.max_grad_norm,
-            check=self.check_finite,
+            check=self.check_finite,  # names this iteration and the last checkpoint
             compile=bool(algo.get("compile", False)),
         )
         capacity = max(n_envs, int(algo.buffer_frames) // (self.seg_len * self.learners))
@@ -191,10 +375,8 @@ class ACER(Algorithm):
 
     def _step(self, segments) -> Metrics:
         """One gradient update on ``segments``, then the average policy network's
-        (:class:`~beta_rl.objectives.acer_fast.ACERFastUpdate`; the policy and the critics are
-        clipped apart: the critic's gradient grows with the returns' scale and, clipped
-        together, would shrink the policy's step with it)."""
-        return {f"acer/{k}": v for k, v in self.fast(segments).items()}
+        (:class:`ACERUpdate`)."""
+        return {f"acer/{k}": v for k, v in self.step(segments).items()}
 
     def learn(self, batch) -> list[Metrics]:
         """Store a collected batch ``[..., time]`` of segments and learn from it: each
@@ -289,7 +471,7 @@ class ACER(Algorithm):
 
         collector = None
         try:
-            self.fast.check = check
+            self.step.check = check
             self.buffer = ReplayBuffer(
                 storage=LazyTensorStorage(self.buffer.storage.max_size, device=self.device),
                 batch_size=self.per_update,
@@ -297,10 +479,10 @@ class ACER(Algorithm):
             self.updates, batches = 0, 0
             torch.manual_seed(seed + 7919 * (index + 1))
             if state is not None:
-                saved = torch.load(io.BytesIO(state), weights_only=False)
+                saved = from_bytes(state)
                 if saved["replay"] is not None:
                     self.buffer.load_state_dict(saved["replay"])
-                set_rng_state(saved["rng"])
+                set_rng_tensors(saved["rng"])
                 self.updates, batches = saved["updates"], saved["batches"]
             collector = common.make_collector(
                 self.cfg.env,
@@ -328,17 +510,13 @@ class ACER(Algorithm):
                 if command == "stop":  # (what it sent is flushed at exit: the main process
                     return  # reads the queue until its learners have ended)
                 if command == "state":
-                    buf = io.BytesIO()
-                    torch.save(
-                        {
-                            "replay": self.replay_state(),
-                            "rng": rng_state(),
-                            "updates": self.updates,
-                            "batches": batches,
-                        },
-                        buf,
-                    )
-                    send(("state", index, buf.getvalue()))
+                    saved = {
+                        "replay": self.replay_state(),
+                        "rng": rng_tensors(),
+                        "updates": self.updates,
+                        "batches": batches,
+                    }
+                    send(("state", index, to_bytes(saved)))
                     continue
                 with tickets.get_lock():
                     granted = tickets.value > 0
@@ -351,10 +529,11 @@ class ACER(Algorithm):
                 before = self.updates
                 infos = self.learn(batch)
                 batches += 1
-                # as bytes, as the states: no tensor (and no file descriptor) crosses the queue
-                small = io.BytesIO()
-                torch.save(batch.reshape(-1, batch.shape[-1]).select(*keep).clone(), small)
-                send(("batch", index, small.getvalue(), (infos, self.updates - before)))
+                # as bytes of plain tensors, as the states: no tensor (and no file descriptor)
+                # crosses the queue, and what arrives loads with weights_only=True
+                small = batch.reshape(-1, batch.shape[-1]).select(*keep)
+                payload = {"data": small.to_dict(), "batch_size": list(small.batch_size)}
+                send(("batch", index, to_bytes(payload), (infos, self.updates - before)))
         except NonFinite as err:
             send(("diverged", index, str(err)))
         except BaseException:
@@ -382,7 +561,7 @@ class HogwildLearners:
         self.algo, self.remaining = algo, batches
         for tensor in algo.loss.state_dict(keep_vars=True).values():
             tensor.share_memory_()  # in place: every module and view of these storages follows
-        algo.fast.share_adam_state()
+        share_optimizer_state(algo.optim)
         ctx = mp.get_context("fork")  # the learners start from this process's model at once
         self.tickets = ctx.Value("q", batches)
         self.results = ctx.Queue(maxsize=4 * algo.learners)
@@ -429,7 +608,8 @@ class HogwildLearners:
             if message[0] == "batch":
                 self.remaining -= 1
                 self.metrics = message[3]
-                yield torch.load(io.BytesIO(message[2]), weights_only=False)
+                payload = from_bytes(message[2])
+                yield TensorDict(payload["data"], batch_size=payload["batch_size"])
             elif message[0] != "state":
                 self._raise(message)
 
