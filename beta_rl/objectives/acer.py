@@ -444,8 +444,8 @@ class ACERLoss(LossModule):
 
         stats = self._statistics(self._policy, obs)
         terms = self._terms([s.detach() for s in stats])  # π_φ, φ held fixed
-        a_prime = terms.sample()
-        samples = terms.sample((n,))
+        draws = terms.sample((n + 1,))  # a′ ~ π, then the SDN's u₁..uₙ ~ π
+        a_prime, samples = draws[0], draws[1:]
         log_pi, log_pi_prime = terms.log_prob(torch.stack([action, a_prime]))
         with torch.no_grad():
             rho = (log_pi - stored_log_prob).exp()

@@ -149,9 +149,12 @@ class BetaTerms(_ClosedForm):
         self.digamma = torch.digamma(self.x)
 
     def sample(self, shape=()):
-        a, b = self.stats
-        # ScaledBeta.sample's draw: its base D.Beta, mapped to [low, high]
-        x = D.Beta(a, b, validate_args=False).sample(shape)
+        # X/(X + Y) ~ Beta(α, β) for X ~ Gamma(α), Y ~ Gamma(β), mapped to [low, high] as
+        # ScaledBeta.sample maps its draw. (D.Beta's own sampler is an autograd.Function, which
+        # torch.func transforms cannot trace, and inductor mislays a stacked [α, β].)
+        a, b = (s.expand(*shape, *s.shape) for s in self.stats)
+        x = D.Gamma(a, 1.0, validate_args=False).sample()
+        x = x / (x + D.Gamma(b, 1.0, validate_args=False).sample())
         return (self.low + (self.high - self.low) * x).clamp(self.low, self.high)
 
     def _log_density(self, value, x, lgamma):

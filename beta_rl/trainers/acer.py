@@ -54,6 +54,7 @@ __all__ = [
     "ACER",
     "METRICS",
     "ACERUpdate",
+    "AverageUpdate",
     "HogwildLearners",
     "build",
     "make_loss",
@@ -176,6 +177,7 @@ class ACERUpdate:
         """The loss's outputs, their gradient left in each trained tensor's ``.grad``."""
         params = self.actor_params + self.critic_params
         if self.compiled:
+            self.loss.average_policy  # noqa: B018  (built outside the traced function)
             named = {n: p.detach() for n, p in zip(self._names, params, strict=True)}
             try:
                 grads, out = self._gradient(named, self.loss.tensors(batch))
@@ -195,7 +197,7 @@ class ACERUpdate:
             for p, g in zip(params, grads, strict=True):
                 p.grad = g
             return out
-        out = self.loss(batch)
+        out = self.loss.core(*self.loss.tensors(batch))  # forward without the output TensorDict
         self.optimizer.zero_grad(set_to_none=True)
         (out["loss_objective"] + out["loss_critic"]).backward()
         return out
@@ -219,6 +221,30 @@ class ACERUpdate:
         self.average.step()
         metrics = torch.stack([out[k].detach() for k in METRICS[:-2]] + [actor_norm, critic_norm])
         return dict(zip(METRICS, metrics.tolist(), strict=True))
+
+
+class AverageUpdate(SoftUpdate):
+    """TorchRL's ``SoftUpdate`` of the average policy network, φ_avg ← α·φ_avg + (1 − α)·φ
+    (α = ``eps``), stepping its (source, target) tensor pairs one ``lerp_`` each: its own
+    ``step`` goes through TensorDict operations that cost more than the arithmetic of a few
+    small layers. The pairs are the ones ``SoftUpdate`` selected (the trained tensors; the
+    buffers are :meth:`ACERLoss.sync_average_buffers`'), the very tensors of the loss."""
+
+    @torch.no_grad()
+    def step(self) -> None:
+        pairs = self.__dict__.get("_pairs")
+        if pairs is None:
+            pairs = []
+            for key, source in self._sources.items(True, True):
+                key = key if isinstance(key, tuple) else (key,)
+                target = self._targets.get((f"target_{key[0]}", *key[1:]))
+                if target.requires_grad:
+                    raise RuntimeError("the target parameter is part of a graph.")
+                pairs.append((source, target))
+            self.__dict__["_pairs"] = pairs
+        weight = 1.0 - self.eps
+        for source, target in pairs:
+            target.lerp_(source, weight)
 
 
 def make_optimizer(loss: ACERLoss, lr: float) -> torch.optim.Adam:
@@ -352,7 +378,7 @@ class ACER(Algorithm):
         self.step = ACERUpdate(
             self.loss,
             self.optim,
-            SoftUpdate(self.loss, eps=float(algo.average_decay)),
+            AverageUpdate(self.loss, eps=float(algo.average_decay)),
             max_grad_norm=self.max_grad_norm,
             check=self.check_finite,  # names this iteration and the last checkpoint
             compile=bool(algo.get("compile", False)),
