@@ -11,7 +11,7 @@ from torchrl.data import Bounded
 from torchrl.modules import ValueOperator
 from torchrl.objectives import SoftUpdate
 
-from beta_rl.distributions import ScaledBeta
+from beta_rl.distributions import ScaledBeta, policy_entropy, policy_kl
 from beta_rl.models import ActionValueMLP, RunningNorm
 from beta_rl.objectives.acer import (
     ACERLoss,
@@ -150,10 +150,12 @@ def tiny_loss(
     seed: int = 0,
     sigma: str | None = None,
     norm: RunningNorm | None = None,
+    dtype: torch.dtype = torch.float32,
     **kwargs,
 ):
     """A small ACER loss whose actor, V and A share one RunningNorm (``norm``, if given), as the
-    trainer builds them; Gaussian-like dists take ``sigma`` (default tanh, §4.2)."""
+    trainer builds them; Gaussian-like dists take ``sigma`` (default tanh, §4.2). The networks
+    are cast to ``dtype`` before the loss is built."""
     torch.manual_seed(seed)
     obs_dim, act_dim = 3, 2
     low, high = -torch.ones(act_dim), 2 * torch.ones(act_dim)
@@ -173,6 +175,8 @@ def tiny_loss(
     advantage = TensorDictModule(
         ActionValueMLP(norm, net, low, high), ["observation", "action"], ["advantage"]
     )
+    for module in (actor, value, advantage):
+        module.to(dtype)
     return ACERLoss(actor, value, advantage, num_samples=num_samples, **kwargs), actor
 
 
@@ -183,18 +187,19 @@ def segments(
     seed: int = 0,
     obs_loc: float = 0.0,
     obs_scale: float = 1.0,
+    dtype: torch.dtype = torch.float32,
 ) -> TensorDict:
     """Synthetic trajectory segments acted by ``actor`` (its statistics stored as μ), with
     observations ``obs_loc + obs_scale·N(0, 1)``."""
     g = torch.Generator().manual_seed(seed)
-    obs = obs_scale * torch.randn(batch, steps, 3, generator=g) + obs_loc
+    obs = (obs_scale * torch.randn(batch, steps, 3, generator=g) + obs_loc).to(dtype)
     with torch.no_grad():
         td = actor(TensorDict({"observation": obs}, [batch, steps]))
     ends = torch.rand(batch, steps, 1, generator=g)
     td["next"] = TensorDict(
         {
-            "observation": torch.randn(batch, steps, 3, generator=g),
-            "reward": torch.randn(batch, steps, 1, generator=g),
+            "observation": torch.randn(batch, steps, 3, generator=g).to(dtype),
+            "reward": torch.randn(batch, steps, 1, generator=g).to(dtype),
             "terminated": ends < 0.1,
             "done": ends < 0.2,
         },
@@ -288,3 +293,169 @@ def test_loss_keys_can_be_renamed():
     loss.set_keys(sample_log_prob="logp", reward="r")
     assert "logp" in loss.in_keys and ("next", "r") in loss.in_keys
     assert torch.isfinite(loss(td)["loss_critic"])
+
+
+# -- the whole loss on fixtures where every branch is active, against Algorithm 3 in float64 ------
+DISTS = ["beta", "gaussian", "tanh_normal", "truncated_normal"]
+#: δ and c small enough for the trust region and the truncation to act, λ < 1 for the traces.
+ACTIVE = {"delta": 1e-3, "truncation": 0.7, "lmbda": 0.9, "entropy_coeff": 0.05}
+
+
+def active_loss(dist: str, seed: int = 0, closed_form: bool = True):
+    """A float64 loss whose policy moved away from the behaviour policy that acted and from the
+    average network, with observation statistics that are not the identity; and its batch."""
+    f64 = torch.float64
+    loss, actor = tiny_loss(dist, seed=seed, closed_form=closed_form, dtype=f64, **ACTIVE)
+    batch = segments(actor, batch=4, steps=8, seed=seed + 1, obs_loc=0.5, obs_scale=2.0, dtype=f64)
+    g = torch.Generator().manual_seed(seed + 2)
+    with torch.no_grad():
+        for params, size in (
+            (loss.actor_network_params, 0.3),
+            (loss.target_actor_network_params, 0.2),
+        ):
+            for p in params.values(True, True):
+                if p.requires_grad or params is loss.target_actor_network_params and p.ndim:
+                    p.add_(size * torch.randn(p.shape, generator=g, dtype=p.dtype))
+        norm = loss.actor_network.module[0].module[0][0]
+        norm.update(batch["observation"])
+        loss.sync_average_buffers()
+    return loss, batch
+
+
+class Spy:
+    """Records what the loss's policy terms drew (a′ and the SDN's uᵢ) and the RNG state before
+    the entropy (a sample estimate for ``tanh_normal``), so that the reference sees the same
+    noise. Nothing is replaced."""
+
+    def __init__(self, loss: ACERLoss) -> None:
+        self.factory = loss._terms
+        loss.__dict__["_terms"] = self
+
+    def __call__(self, stats):
+        terms = self.factory(stats)
+        sample, entropy = terms.sample, terms.entropy
+
+        def recorded_sample(shape=()):
+            self.draws = sample(shape)
+            return self.draws
+
+        def recorded_entropy():
+            self.rng = torch.get_rng_state()
+            return entropy()
+
+        terms.sample, terms.entropy = recorded_sample, recorded_entropy
+        return terms
+
+
+def algorithm3(loss: ACERLoss, batch: TensorDict, draws: torch.Tensor, rng: torch.Tensor):
+    """Wang et al. 2016, Algorithm 3 (continuous ACER), written from its definitions through the
+    TensorDict modules and the distribution objects, with the loss's options and the same draws
+    (a′ = draws[0], uᵢ = draws[1:]). Returns loss_objective, loss_critic and diagnostics."""
+    actor, c, delta = loss.actor_network, loss.truncation, loss.delta
+    n, (batch_size, steps), dim = loss.num_samples, batch.batch_size, batch["action"].shape[-1]
+    keys = loss._stat_keys
+    obs = batch.select("observation")
+    stats = actor.get_dist_params(obs.copy()).select(*keys)  # φ(θ)
+    leaves = stats.detach().clone().requires_grad_(True)
+    pi = actor.build_dist_from_params(leaves)
+    mu = actor.build_dist_from_params(batch.select(*keys))
+    a, a_prime, u = batch["action"], draws[0], draws[1:]
+    with torch.no_grad():
+        rho = (pi.log_prob(a) - batch["action_log_prob"]).exp()
+        rho_prime = (pi.log_prob(a_prime) - mu.log_prob(a_prime)).exp()
+
+    def advantage(action):
+        td = obs.expand(*action.shape[:-1]).copy()
+        td["action"] = action
+        return loss.advantage_network(td)["advantage"].squeeze(-1)
+
+    value = loss.value_network(obs.copy())["state_value"].squeeze(-1)
+    with torch.no_grad():
+        next_value = loss.value_network(batch["next"].select("observation").copy())
+        next_value = next_value["state_value"].squeeze(-1)
+    baseline = advantage(u).mean(0)
+    q = value + advantage(a) - baseline  # Q̃(s, a), the SDN
+    with torch.no_grad():
+        q_prime = value + advantage(a_prime) - baseline
+        v, q_det = value.detach(), q.detach()
+        traces = loss.lmbda * torch.clamp(rho ** (1.0 / dim), max=1.0)
+        terminated = batch["next", "terminated"].squeeze(-1)
+        truncated = batch["next", "done"].squeeze(-1) & ~terminated
+        q_ret, q_opc = torch.empty_like(v), torch.empty_like(v)
+        for b in range(batch_size):
+            rows = [x[b].tolist() for x in (q_det, v, next_value, terminated, truncated)]
+            r = batch["next", "reward"][b].squeeze(-1).tolist()
+            q_ret[b] = torch.tensor(
+                reference_retrace(
+                    r, rows[0], rows[1], rows[2], traces[b].tolist(), *rows[3:], loss.gamma
+                ),
+                dtype=torch.float64,
+            )
+            ones = [1.0] * steps
+            q_opc[b] = torch.tensor(
+                reference_retrace(r, rows[0], rows[1], rows[2], ones, *rows[3:], loss.gamma),
+                dtype=torch.float64,
+            )
+        if not loss.use_opc:
+            q_opc = q_ret
+        truncated_weight = torch.minimum(rho, torch.full_like(rho, c))
+        correction = torch.clamp(1.0 - c / rho_prime, min=0.0)
+    torch.set_rng_state(rng)
+    objective = (
+        truncated_weight * pi.log_prob(a) * (q_opc - v)
+        + correction * (q_prime - v) * pi.log_prob(a_prime)
+        + loss.entropy_coeff * policy_entropy(pi)
+    )
+    g = torch.cat(torch.autograd.grad(objective.sum(), [leaves[k] for k in keys]), -1)
+    with torch.no_grad(), loss.target_actor_network_params.to_module(actor):
+        average = actor.build_dist_from_params(actor.get_dist_params(obs.copy()).select(*keys))
+    k_leaves = stats.detach().clone().requires_grad_(True)
+    kl = policy_kl(average, actor.build_dist_from_params(k_leaves))
+    k = torch.cat(torch.autograd.grad(kl.sum(), [k_leaves[key] for key in keys]), -1)
+    # the projection onto kᵀz ≤ δ (eq. 12)
+    scale = torch.clamp(((k * g).sum(-1) - delta) / (k * k).sum(-1), min=0.0)
+    z = g - scale.unsqueeze(-1) * k
+    phi = torch.cat([stats[key] for key in keys], -1)
+    loss_objective = -(phi * z).sum(-1).mean()
+    v_target = torch.clamp(rho, max=1.0) * (q_ret - q_det) + v
+    loss_critic = 0.5 * ((q_ret - q) ** 2).mean() + 0.5 * ((v_target - value) ** 2).mean()
+    return {
+        "loss_objective": loss_objective,
+        "loss_critic": loss_critic,
+        "policy_objective": objective.detach().mean(),
+        "kl_average": kl.detach().mean(),
+        "trust_region_active": ((k * g).sum(-1) > delta).float().mean(),
+        "rho_truncated": (rho > c).float().mean(),
+        "bias_correction": correction.mean(),
+        "q_retrace": q_ret.mean(),
+    }
+
+
+@pytest.mark.parametrize("closed_form", [True, False], ids=["closed_form", "autograd"])
+@pytest.mark.parametrize("dist", DISTS)
+def test_the_loss_and_its_gradients_are_algorithm_3_where_every_branch_acts(dist, closed_form):
+    loss, batch = active_loss(dist, closed_form=closed_form)
+    assert loss.closed_form == (closed_form and dist in ("beta", "gaussian"))
+    spy = Spy(loss)
+    params = [p for p in loss.parameters() if p.requires_grad]
+    torch.manual_seed(11)
+    ours = loss(batch)
+    grads = torch.autograd.grad(ours["loss_objective"] + ours["loss_critic"], params)
+    ref = algorithm3(loss, batch, spy.draws, spy.rng)
+    ref_grads = torch.autograd.grad(ref["loss_objective"] + ref["loss_critic"], params)
+    # every branch acts on this fixture (asserted, so that a new fixture cannot lose them)
+    assert ours["trust_region_active"].item() >= 0.2
+    assert 0 < ours["rho_truncated"].item() < 1
+    assert ours["bias_correction"].item() > 1e-3
+    assert ours["kl_average"].item() > 1e-3  # the average network is apart from the policy
+    assert (
+        batch["next", "terminated"].any()
+        and (batch["next", "done"] & ~batch["next", "terminated"]).any()
+    )
+    for key, value in ref.items():
+        torch.testing.assert_close(ours[key], value, rtol=1e-9, atol=1e-12, msg=key)
+    scale = max(g.abs().max().item() for g in ref_grads)
+    for ours_g, ref_g in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(ours_g, ref_g, rtol=1e-7, atol=1e-9 * scale)
+    actor_grads = grads[: len(loss.trained_parameters()[0])]
+    assert all(g.abs().max() > 0 for g in actor_grads)

@@ -140,8 +140,9 @@ class ACERLoss(LossModule):
       V^target = min(1, ρ)(Q^ret − Q̃(s, a)) + V(s) (both targets detached).
     * detached diagnostics: ``policy_objective`` (truncated importance-weighted term + bias
       correction + entropy bonus), ``kl_average`` (mean KL(π_avg‖π)), ``entropy``, ``rho``
-      (mean ρ), ``rho_truncated`` (fraction with ρ > c), ``trust_region_active`` (fraction
-      of samples projected), ``q_retrace`` (mean Q^ret).
+      (mean ρ), ``rho_truncated`` (fraction with ρ > c), ``bias_correction`` (mean
+      [1 − c/ρ′]₊), ``trust_region_active`` (fraction of samples projected), ``q_retrace``
+      (mean Q^ret).
 
     The policy gradient per step (Algorithm 3):
     g = min(c, ρ)·∇_φ log π(a|φ)·(Q^opc − V) + [1 − c/ρ′]₊·(Q̃(s, a′) − V)·∇_φ log π(a′|φ)
@@ -331,6 +332,24 @@ class ACERLoss(LossModule):
         for key in self._buffer_keys:
             target[key].copy_(source[key])
 
+    def _apply(self, fn, *args, **kwargs):
+        """``.to(...)``, ``.double()``, ...: allowed only where they leave the tensors where they
+        are. The networks' modules hold the loss's tensors, and a conversion would give the loss
+        new buffers apart from the modules' (which the trainer's observation statistics update):
+        move or cast the networks before building the loss."""
+        out = super()._apply(fn, *args, **kwargs)
+        module_buffers = dict(self._policy.named_buffers())
+        params = self.actor_network_params
+        prefix = tuple(self._policy_prefix.split("."))
+        for name, buffer in module_buffers.items():
+            held = params.get((*prefix, *name.split(".")))
+            if held.data_ptr() != buffer.data_ptr() or held.dtype != buffer.dtype:
+                raise RuntimeError(
+                    "ACERLoss: its tensors were converted apart from its networks' modules; "
+                    "move or cast the networks (actor, value, advantage) before building the loss"
+                )
+        return out
+
     # -- the networks as plain modules -----------------------------------------------------------
     @property
     def average_policy(self) -> nn.Module:
@@ -514,6 +533,7 @@ class ACERLoss(LossModule):
             "entropy": entropy.mean(),
             "rho": rho.mean(),
             "rho_truncated": (rho > self.truncation).float().mean(),
+            "bias_correction": correction.mean(),
             "trust_region_active": active,
             "q_retrace": q_ret.mean(),
         }
@@ -528,6 +548,7 @@ OUT_KEYS = (
     "entropy",
     "rho",
     "rho_truncated",
+    "bias_correction",
     "trust_region_active",
     "q_retrace",
 )

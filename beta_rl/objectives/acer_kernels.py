@@ -101,7 +101,10 @@ class AutogradTerms(PolicyTerms):
     def gradients(self, c_log_prob, entropy_coeff):
         objective = (c_log_prob * self._log_prob).sum() + entropy_coeff * self._entropy.sum()
         leaves = [*self._g_leaves, *self._k_leaves]
-        grads = torch.autograd.grad(objective + self._kl.sum(), leaves, allow_unused=True)
+        # retain_graph: gradients() may be asked again with other coefficients
+        grads = torch.autograd.grad(
+            objective + self._kl.sum(), leaves, allow_unused=True, retain_graph=True
+        )
         grads = [
             torch.zeros_like(x) if d is None else d for d, x in zip(grads, leaves, strict=True)
         ]

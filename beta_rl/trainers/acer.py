@@ -372,7 +372,9 @@ class ACER(Algorithm):
             cfg, probe.observation_spec, self.action_spec
         )
         probe.close()
-        self.loss = make_loss(cfg, self.actor, value, advantage).to(device)
+        for module in (self.actor, value, advantage):  # before the loss, which holds their tensors
+            module.to(device)
+        self.loss = make_loss(cfg, self.actor, value, advantage)
         self.optim = make_optimizer(self.loss, float(algo.lr))
         self.optimizers = {"optim": self.optim}
         self.step = ACERUpdate(
