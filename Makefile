@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # Extra arguments for `make run`, e.g. `make run ARGS="dist=gaussian env=mountaincar"`.
 ARGS   ?=
 
-.PHONY: install install-dev install-cluster run test test-all test-cluster lint format clean
+.PHONY: install install-dev install-cluster run test test-all test-cluster mutants lint format clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +40,10 @@ test: install-dev
 
 test-all: install-dev
 	$(BIN)/python -m pytest -q -n auto --dist worksteal -m "slow or not slow or slurm"
+
+# ACER's update mutated term by term (tests/mutants.py): each mutant must fail a fast test.
+mutants: install-dev
+	$(BIN)/python tests/mutants.py
 
 # A one-node SLURM cluster on this machine (as root: installs slurm-wlm and munge), the sweep
 # test against it (tests/test_slurm.py: 4 jobs, one requeued mid-run), then the cluster stopped.

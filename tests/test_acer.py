@@ -352,7 +352,7 @@ def algorithm3(loss: ACERLoss, batch: TensorDict, draws: torch.Tensor, rng: torc
     TensorDict modules and the distribution objects, with the loss's options and the same draws
     (a′ = draws[0], uᵢ = draws[1:]). Returns loss_objective, loss_critic and diagnostics."""
     actor, c, delta = loss.actor_network, loss.truncation, loss.delta
-    n, (batch_size, steps), dim = loss.num_samples, batch.batch_size, batch["action"].shape[-1]
+    (batch_size, steps), dim = batch.batch_size, batch["action"].shape[-1]
     keys = loss._stat_keys
     obs = batch.select("observation")
     stats = actor.get_dist_params(obs.copy()).select(*keys)  # φ(θ)

@@ -64,7 +64,9 @@ def test_each_closed_form_term_is_its_distributions_autograd_gradient(dist, clip
         leaves = [p.clone().requires_grad_(True) for p in phi]
         value = term(distribution(dist, leaves, clip))
         grads = torch.autograd.grad(value.sum(), leaves, allow_unused=True)
-        return value.detach(), [torch.zeros_like(p) if d is None else d for d, p in zip(grads, phi)]
+        return value.detach(), [
+            torch.zeros_like(p) if d is None else d for d, p in zip(grads, phi, strict=True)
+        ]
 
     # log π(a|φ), weighted per action: the first two terms of the policy objective
     lp_ref, dlp_ref = autograd(lambda d: coeff * d.log_prob(actions))
@@ -86,7 +88,9 @@ def test_each_closed_form_term_is_its_distributions_autograd_gradient(dist, clip
         # g with one term at a time, and k
         g_log_prob, k = terms.gradients(coeff, 0.0)
         g_entropy, _ = terms.gradients(torch.zeros_like(coeff), 1.0)
-        for ours, ref in (*zip(g_log_prob, dlp_ref), *zip(g_entropy, dh_ref), *zip(k, dkl_ref)):
+        pairs = [*zip(g_log_prob, dlp_ref, strict=True), *zip(g_entropy, dh_ref, strict=True)]
+        pairs += list(zip(k, dkl_ref, strict=True))
+        for ours, ref in pairs:
             torch.testing.assert_close(ours, ref, rtol=1e-10, atol=1e-12)
         # the combination: c·∇ log π + c_H·∇H
         g, _ = terms.gradients(coeff, 0.37)
