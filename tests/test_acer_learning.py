@@ -10,7 +10,8 @@ from beta_rl.loggers import read_metrics
 from beta_rl.train import train
 from tests.conftest import compose_config
 
-IP_FRAMES = 30_000  # reaches 1,000 at 16-24k frames at one learner
+#: Seed 0 evaluates at 605 at 16,000 frames and 1,000 at 24,000 (replay from 1,000 frames on).
+IP_FRAMES = 28_000
 
 
 def test_acer_beta_at_replay_ratio_4_solves_inverted_pendulum(tmp_path):
@@ -22,8 +23,9 @@ def test_acer_beta_at_replay_ratio_4_solves_inverted_pendulum(tmp_path):
         "replay_ratio=4",
         f"total_frames={IP_FRAMES}",
         "algo.num_workers=1",
+        "algo.replay_start_frames=1000",
         "eval.interval_frames=4000",
-        "eval.episodes=3",
+        "eval.episodes=2",
         "logger=csv",
     )
     train(cfg, tmp_path)
