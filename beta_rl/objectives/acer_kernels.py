@@ -147,9 +147,11 @@ class BetaTerms(_ClosedForm):
         self.scale64 = (high - low).double()
         self.log_scale64 = torch.log(self.scale64)
         a64, b64 = a.double(), b.double()
-        self.x = torch.stack([a64, b64, a64 + b64])  # α, β, α + β
-        self.lgamma = torch.lgamma(self.x)
-        self.digamma = torch.digamma(self.x)
+        stacked = torch.stack([a64, b64, a64 + b64])  # α, β, α + β: one call per function
+        self.stacked = stacked
+        self.x = (a64, b64, stacked[2])
+        self.lgamma = torch.lgamma(stacked).unbind(0)
+        self.digamma = torch.digamma(stacked).unbind(0)
 
     def sample(self, shape=()):
         # X/(X + Y) ~ Beta(α, β) for X ~ Gamma(α), Y ~ Gamma(β), mapped to [low, high] as
@@ -176,13 +178,13 @@ class BetaTerms(_ClosedForm):
 
     def behaviour_log_prob(self, behaviour, value):
         a, b = (x.double() for x in behaviour)
-        x = torch.stack([a, b, a + b])
-        return self._log_density(value, x, torch.lgamma(x))[0]
+        lgamma = torch.lgamma(torch.stack([a, b, a + b])).unbind(0)
+        return self._log_density(value, (a, b, None), lgamma)[0]
 
     def entropy(self):
         (a, b, s), (lg_a, lg_b, lg_s) = self.x, self.lgamma
         psi_a, psi_b, psi_s = self.digamma
-        tri_a, tri_b, tri_s = torch.polygamma(1, self.x)
+        tri_a, tri_b, tri_s = torch.polygamma(1, self.stacked).unbind(0)
         h = lg_a + lg_b - lg_s - (2.0 - s) * psi_s - ((a - 1) * psi_a + (b - 1) * psi_b)
         t0 = (s - 2.0) * tri_s
         self._dentropy = (t0 - (a - 1) * tri_a, t0 - (b - 1) * tri_b)
@@ -191,8 +193,9 @@ class BetaTerms(_ClosedForm):
     def kl(self, average):
         ap, bp = (x.double() for x in average)
         sp = ap + bp
-        lg_ap, lg_bp, lg_sp = torch.lgamma(torch.stack([ap, bp, sp]))
-        psi_ap, psi_bp, psi_sp = torch.digamma(torch.stack([ap, bp, sp]))
+        stacked = torch.stack([ap, bp, sp])
+        lg_ap, lg_bp, lg_sp = torch.lgamma(stacked).unbind(0)
+        psi_ap, psi_bp, psi_sp = torch.digamma(stacked).unbind(0)
         (aq, bq, sq), (lg_aq, lg_bq, lg_sq), (psi_aq, psi_bq, psi_sq) = (
             self.x,
             self.lgamma,
