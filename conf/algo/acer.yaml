@@ -22,9 +22,10 @@ entropy_coeff: 0.001       # entropy bonus (thesis §4)
 use_opc: true              # Q^opc in the policy gradient (Wang et al.), else Q^ret
 max_grad_norm: 40          # gradient-norm clipping, policy and critic apart (Wang et al. clip)
 hidden: [64, 64]           # tanh MLPs of the policy, V and A (this project's choice, as TRPO)
-compile: false             # torch.compile the update as one graph (loss, gradient, clipping; Beta
-                           # and the Gaussians): 2x the eager update's speed, but the first update
-                           # compiles (3-70 s on 2 cores); the fig4_2_acer/fig4_3 presets turn it on
+compile: false             # torch.compile the loss and its gradient as one graph (dist=beta and
+                           # dist=gaussian, whose terms have closed forms; other dists run eager);
+                           # the first update compiles, so the long presets (fig4_2_acer, fig4_3)
+                           # turn it on
 learners: 1                # Hogwild learner processes (Wang et al.'s asynchronous setup), each with
                            # its own envs_per_worker copies and replay, updating one shared model;
                            # > 1 ignores num_workers; runs are reproducible only with 1
