@@ -171,16 +171,21 @@ class ACERUpdate:
             return out["loss_objective"] + out["loss_critic"], out
 
         grads, out = grad(total, has_aux=True)(params)
-        return [grads[n] for n in self._names], {k: v.detach() for k, v in out.items()}
+        grads = [grads[n] for n in self._names]
+        na = len(self.actor_params)
+        # the first half of clip_grad_norm_, in the graph: the actor's and the critics' norms
+        norms = [torch.nn.utils.get_total_norm(part) for part in (grads[:na], grads[na:])]
+        return grads, norms, {k: v.detach() for k, v in out.items()}
 
-    def _losses_and_grads(self, batch) -> dict[str, torch.Tensor]:
-        """The loss's outputs, their gradient left in each trained tensor's ``.grad``."""
+    def _losses_and_grads(self, batch) -> tuple[dict[str, torch.Tensor], list | None]:
+        """The loss's outputs, their gradient left in each trained tensor's ``.grad``, and (when
+        compiled) the actor's and the critics' gradient norms; else None."""
         params = self.actor_params + self.critic_params
         if self.compiled:
             self.loss.average_policy  # noqa: B018  (built outside the traced function)
             named = {n: p.detach() for n, p in zip(self._names, params, strict=True)}
             try:
-                grads, out = self._gradient(named, self.loss.tensors(batch))
+                grads, norms, out = self._gradient(named, self.loss.tensors(batch))
             except Exception as err:  # noqa: BLE001  (the compiler, not the maths)
                 if self._compile_ran:
                     raise
@@ -196,18 +201,26 @@ class ACERUpdate:
             self._compile_ran = True
             for p, g in zip(params, grads, strict=True):
                 p.grad = g
-            return out
+            return out, norms
         out = self.loss.core(*self.loss.tensors(batch))  # forward without the output TensorDict
         self.optimizer.zero_grad(set_to_none=True)
         (out["loss_objective"] + out["loss_critic"]).backward()
-        return out
+        return out, None
 
     def __call__(self, batch) -> dict[str, float]:
         """One update; returns :data:`METRICS` as floats."""
-        out = self._losses_and_grads(batch)
-        clip = torch.nn.utils.clip_grad_norm_
-        actor_norm = clip(self.actor_params, self.max_grad_norm, foreach=True)
-        critic_norm = clip(self.critic_params, self.max_grad_norm, foreach=True)
+        out, norms = self._losses_and_grads(batch)
+        bound = self.max_grad_norm
+        if norms is None:
+            clip = torch.nn.utils.clip_grad_norm_
+            actor_norm = clip(self.actor_params, bound, foreach=True)
+            critic_norm = clip(self.critic_params, bound, foreach=True)
+        else:  # the compiled graph computed the norms: clip_grad_norm_'s second half
+            actor_norm, critic_norm = norms
+            torch.nn.utils.clip_grads_with_norm_(self.actor_params, bound, actor_norm, foreach=True)
+            torch.nn.utils.clip_grads_with_norm_(
+                self.critic_params, bound, critic_norm, foreach=True
+            )
         values = torch.stack(
             [out["loss_objective"].detach(), out["loss_critic"].detach(), actor_norm, critic_norm]
         )
