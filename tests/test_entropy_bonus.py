@@ -17,7 +17,7 @@ from torchrl.modules import TanhNormal, ValueOperator
 
 from beta_rl import distributions
 from beta_rl.distributions import ScaledBeta
-from beta_rl.objectives import acer, trpo
+from beta_rl.objectives import acer, acer_kernels, trpo
 from beta_rl.objectives.trpo import TRPOLoss
 from beta_rl.policies import make_actor
 
@@ -72,7 +72,8 @@ def test_trpo_entropy_bonus_of_tanh_normal_has_the_gradient_of_the_entropy(loc, 
 
 def test_one_entropy_helper_serves_trpo_and_acer():
     policy_entropy = distributions.policy_entropy
-    assert trpo.policy_entropy is policy_entropy and acer.policy_entropy is policy_entropy
+    assert trpo.policy_entropy is policy_entropy
+    assert acer_kernels.policy_entropy is policy_entropy  # ACERLoss's terms
     assert not hasattr(trpo, "_entropy") and not hasattr(acer, "_entropy")
     # Analytic where the distribution has an entropy ...
     a = torch.tensor([[2.0, 3.0]])

@@ -158,7 +158,8 @@ def test_acer_trust_region_uses_the_exact_kl_of_the_truncated_normal():
     td = acer_segments(actor)
     first, second = loss(td)["kl_average"].item(), loss(td)["kl_average"].item()
     obs = td.select("observation")
-    avg = actor.build_dist_from_params(loss._stats(obs, average=True))
-    exact = kl_divergence(avg, actor.build_dist_from_params(loss._stats(obs))).mean().item()
+    avg = actor.build_dist_from_params(loss.policy_statistics(obs, average=True))
+    current = actor.build_dist_from_params(loss.policy_statistics(obs))
+    exact = kl_divergence(avg, current).mean().item()
     assert first == second == pytest.approx(exact, rel=1e-6)
     assert exact > 1e-3
