@@ -48,7 +48,7 @@ hydra:
     dir: runs/sweeps/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${algo.name}_${dist.name}_${env.name}_s${seed}
   job:
-    name: beta-rl  # the run directory's log file: beta-rl.log
+    name: cli  # the run directory's log file (cli.log) and a SLURM job's name
     chdir: false
   callbacks:
     failed_jobs:             # a multirun's failed jobs, from their FAILED files, whatever the
