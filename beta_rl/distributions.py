@@ -59,7 +59,9 @@ def _as_bounds(
                 f"{name} has shape {tuple(bound.shape)}; allowed: a scalar or one value per "
                 f"action dimension, shape {tuple(event)}"
             )
-    if not bool((high > low).all()):
+    # Under torch.compile (PPO's minibatch step) the bounds are the actor's, checked when it was
+    # built; a data-dependent branch would split the graph.
+    if not torch.compiler.is_compiling() and not bool((high > low).all()):
         raise ValueError(
             f"low={low.tolist()} and high={high.tolist()}: every low must be strictly less than high"
         )

@@ -27,6 +27,7 @@ TINY = (
     "eval.episodes=1",
     "log_interval_frames=64",  # a log line per batch
     "env=pendulum",
+    "algo.compile=false",  # the compiled step: its own tests below
 )
 
 
@@ -99,6 +100,129 @@ def test_clip_objective_matches_hand_computation(dist):
     entropy = policy_entropy(dist_new).mean()
     torch.testing.assert_close(out["entropy"], entropy.detach(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["loss_entropy"], -0.01 * entropy, rtol=1e-5, atol=1e-6)
+
+
+def _collected_minibatch(
+    *overrides: str, seed: int = 0, fit_critic: bool = False
+) -> tuple[PPO, TensorDict]:
+    """A PPO on pendulum and 64 rows of a batch its collector gathered, with GAE's entries as
+    ``update`` computes them; the actor and the critic then moved, so that ratios leave
+    [1 − ε, 1 + ε] on both sides and values leave their clipping range. ``fit_critic``: the
+    critic's output shifted by the mean error, so that some values are near their targets."""
+    cfg = compose_config(*TINY, "algo.frames_per_batch=128", *overrides)
+    torch.manual_seed(seed)
+    algo = PPO(cfg, torch.device("cpu"))
+    collector = algo.make_collector(128, seed)
+    batch = next(iter(collector))
+    collector.shutdown()
+    batch = batch.reshape(-1, batch.shape[-1])
+    with torch.no_grad():
+        algo.gae(batch)
+        for p in algo.step.params:
+            p.add_(0.3 * torch.randn_like(p))
+        td = batch.reshape(-1)[:64].clone()
+        if fit_critic:
+            last = [m for m in algo.step.value.modules() if isinstance(m, torch.nn.Linear)][-1]
+            last.bias += (td["value_target"] - algo.step.value(td["observation"])).mean()
+    return algo, td
+
+
+def _reference(algo: PPO, td: TensorDict) -> tuple[TensorDict, list[torch.Tensor], torch.Tensor]:
+    """ClipPPOLoss on the minibatch: its outputs, the gradients of loss_objective + loss_critic +
+    loss_entropy clipped by clip_grad_norm_, and the norm before clipping."""
+    for p in algo.step.params:
+        p.grad = None
+    torch.manual_seed(1)  # the entropy's sample estimate, where there is one
+    out = algo.loss(td.clone())
+    (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+    norm = torch.nn.utils.clip_grad_norm_(algo.step.params, float(algo.cfg.algo.max_grad_norm))
+    grads = [p.grad.clone() for p in algo.step.params]
+    for p in algo.step.params:
+        p.grad = None
+    return out, grads, norm
+
+
+def _assert_step_matches(algo: PPO, td: TensorDict, step=None) -> TensorDict:
+    """The minibatch step's losses, diagnostics, gradient norm and clipped gradients equal
+    ClipPPOLoss's (float32 sums in another order: 1e-5)."""
+    step = step or algo.step
+    out, grads, norm = _reference(algo, td)
+    tensors = step.tensors(td)
+    torch.manual_seed(1)
+    mine = step.losses(*tensors)
+    for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx"):
+        torch.testing.assert_close(mine[key], out[key], rtol=1e-5, atol=1e-6, msg=key)
+    torch.testing.assert_close(mine["clip_fraction"], out["clip_fraction"])
+    torch.manual_seed(1)
+    clipped, metrics = step(tensors)
+    torch.testing.assert_close(metrics[-1], norm, rtol=1e-5, atol=1e-6)
+    for mine_g, ref_g in zip(clipped, grads, strict=True):
+        torch.testing.assert_close(mine_g, ref_g, rtol=1e-4, atol=1e-6)
+    return out
+
+
+def _ratios(algo: PPO, td: TensorDict) -> torch.Tensor:
+    with torch.no_grad():
+        dist = algo.step.dist([td["observation"]])
+        return (dist.log_prob(td["action"]) - td["action_log_prob"]).exp()
+
+
+@pytest.mark.parametrize("dist", [*DISTS, "gaussian_action"])
+def test_minibatch_step_equals_clip_ppo_loss(dist):
+    """On a collected batch, with every distribution (an entropy bonus on, so that its gradient
+    counts; tanh_normal's a sample estimate): the plain-tensor step gives ClipPPOLoss's losses,
+    diagnostics and clipped gradients. Ratios are clipped on both sides and the gradient norm is
+    clipped."""
+    extra = (
+        ("dist=gaussian", "dist.clip=action") if dist == "gaussian_action" else (f"dist={dist}",)
+    )
+    algo, td = _collected_minibatch(*extra, "algo.entropy_coeff=0.01")
+    ratio = _ratios(algo, td)
+    assert (ratio < 0.8).any() and (ratio > 1.2).any() and ((ratio > 0.8) & (ratio < 1.2)).any()
+    out = _assert_step_matches(algo, td)
+    assert out["loss_entropy"] != 0
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ("algo.normalize_advantage=false", "algo.max_grad_norm=1000"),  # no clipping of the norm
+        ("algo.clip_value=0.8",),
+        ("algo.clip_value=0.8", "algo.loss_critic_type=l1"),
+        ("algo.loss_critic_type=smooth_l1", "algo.critic_coeff=2.0"),
+    ],
+    ids=lambda o: ",".join(x.removeprefix("algo.") for x in o),
+)
+def test_minibatch_step_equals_clip_ppo_loss_with_each_option(overrides):
+    """Each option that changes the computation, on a collected batch (Beta): the value
+    clipping active on some values and not others, smooth L1 on both sides of 1, the gradient
+    norm below its bound (not clipped) as well as above it."""
+    smooth = "algo.loss_critic_type=smooth_l1" in overrides
+    algo, td = _collected_minibatch("dist=beta", *overrides, fit_critic=smooth)
+    out = _assert_step_matches(algo, td)
+    if "algo.clip_value=0.8" in overrides:
+        assert 0 < out["value_clip_fraction"] < 1
+    if smooth:
+        with torch.no_grad():
+            gap = (algo.step.value(td["observation"]) - td["value_target"]).abs()
+        assert (gap < 1).any() and (gap > 1).any()
+    _, _, norm = _reference(algo, td)
+    assert (norm < 1000) if "algo.max_grad_norm=1000" in overrides else (norm > 0.5)
+
+
+def test_compiled_step_equals_the_eager_one_and_falls_back():
+    """algo.compile=true: one compiled graph (no graph break: fullgraph) whose losses and
+    clipped gradients equal ClipPPOLoss's; where the distribution cannot be traced as one graph
+    (TorchRL's TruncatedNormal branches on data), a warning and the eager step."""
+    algo, td = _collected_minibatch("dist=beta", "algo.compile=true", "algo.entropy_coeff=0.01")
+    assert algo.step.compiled
+    _assert_step_matches(algo, td)
+    assert algo.step.compiled and algo.step._compiled_ran
+    algo, td = _collected_minibatch("dist=truncated_normal", "algo.compile=true")
+    with pytest.warns(RuntimeWarning, match="algo.compile=true failed"):
+        algo.step(algo.step.tensors(td))
+    assert not algo.step.compiled
+    _assert_step_matches(algo, td)
 
 
 def test_update_moves_the_collecting_actor_and_the_entropy_bonus_has_a_gradient():

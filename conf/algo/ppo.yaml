@@ -25,3 +25,6 @@ clip_value: null        # clip V to ±this around its value at collection (SB3 c
                         # bound would hold the critic back
 max_grad_norm: 0.5      # global gradient-norm clip (CleanRL, SB3)
 hidden: [64, 64]        # tanh MLPs of policy and value (CleanRL, SB3 MlpPolicy for MuJoCo)
+compile: true           # torch.compile the minibatch step (loss, gradient, clipping) as one graph;
+                        # the first update compiles it (seconds), then each step is a few times
+                        # faster than eager; false: the same step eager

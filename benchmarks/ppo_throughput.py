@@ -1,0 +1,150 @@
+"""PPO training throughput: beta-rl against Stable-Baselines3's PPO on the same task and settings.
+
+Both run as whole jobs in fresh processes, side by side in one run of this script: rounds
+alternate which one goes first, so that a change in the machine's load falls on both. The same
+settings on both sides: 2,048 frames a batch, 10 epochs of 64-sample minibatches, 64-64 tanh
+policy and value networks, lr 3e-4, γ 0.99, GAE λ 0.95, clip 0.2, value coefficient 0.5, no
+entropy bonus, gradient norm 0.5, one intra-op thread (beta-rl's PPO sets it; SB3 is given it),
+and the same number of frames. SB3's figure is timed around ``learn`` (after its imports and the
+model's construction); beta-rl's over the training job (the summary line's seconds: after the
+imports; the collector's start, the first compile, checkpoints and the first and last
+evaluation, one episode each, included). Each side's whole-process rate (Python's start and the
+imports included) is printed too.
+
+    python benchmarks/ppo_throughput.py --env inverted_double_pendulum
+    python benchmarks/ppo_throughput.py --env humanoid --rounds 2
+
+Needs stable-baselines3 (``pip install stable-baselines3``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+ENVS = {
+    "inverted_pendulum": "InvertedPendulum-v5",
+    "inverted_double_pendulum": "InvertedDoublePendulum-v5",
+    "humanoid": "Humanoid-v5",
+    "hopper": "Hopper-v5",
+    "halfcheetah": "HalfCheetah-v5",
+}
+
+# SB3's PPO with the numbers of conf/algo/ppo.yaml; timed around learn(), printed as "sb3 <s>".
+SB3_JOB = """
+import sys, time, gymnasium as gym, torch
+from stable_baselines3 import PPO
+torch.set_num_threads(1)
+env_id, frames, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+model = PPO(
+    "MlpPolicy", gym.make(env_id), n_steps=2048, batch_size=64, n_epochs=10, learning_rate=3e-4,
+    gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
+    policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh),
+    device="cpu", seed=seed, verbose=0,
+)
+start = time.perf_counter()
+model.learn(total_timesteps=frames)
+print("sb3", model.num_timesteps, time.perf_counter() - start)
+"""
+
+
+def sb3_run(env_id: str, frames: int, seed: int) -> tuple[float, float]:
+    """SB3's PPO in a fresh process: frames/s over ``learn`` and over the whole process."""
+    start = time.perf_counter()
+    result = subprocess.run(
+        [sys.executable, "-c", SB3_JOB, env_id, str(frames), str(seed)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    wall = time.perf_counter() - start
+    _, done, seconds = result.stdout.split()[-3:]
+    return int(done) / float(seconds), int(done) / wall
+
+
+def beta_rl_run(
+    env: str, frames: int, dist: str, seed: int, extra: list[str]
+) -> tuple[float, float]:
+    """``beta-rl algo=ppo`` in a fresh process, as a user runs it: frames/s over the training job
+    (the summary line's seconds) and over the whole process."""
+    with tempfile.TemporaryDirectory() as run_dir:
+        start = time.perf_counter()
+        result = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "cli.py"),
+                "algo=ppo",
+                f"env={env}",
+                f"dist={dist}",
+                f"seed={seed}",
+                f"total_frames={frames}",
+                "logger=none",
+                f"eval.interval_frames={10 * frames}",  # the first and the last evaluation
+                "eval.episodes=1",
+                f"hydra.run.dir={run_dir}",
+                *extra,
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        wall = time.perf_counter() - start
+    summary = [line for line in result.stdout.splitlines() if line.startswith("beta-rl: done")]
+    parts = summary[-1].split(" | ")
+    done = int(parts[2].split()[0])
+    job = float(parts[3].removesuffix(" s"))
+    return done / job, done / wall
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--env", choices=sorted(ENVS), default="inverted_double_pendulum")
+    parser.add_argument("--frames", type=int, default=100_000)
+    parser.add_argument("--dist", default="gaussian", help="beta-rl's policy (SB3's: gaussian)")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "overrides", nargs="*", help="more beta-rl overrides, e.g. algo.compile=false"
+    )
+    args = parser.parse_args()
+    env_id = ENVS[args.env]
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
+    print(f"task {env_id}, {args.frames} frames, dist={args.dist} {' '.join(args.overrides)}")
+    ratios = []
+    for r in range(args.rounds):
+        runs = {}
+        order = ("sb3", "beta-rl") if r % 2 == 0 else ("beta-rl", "sb3")
+        for who in order:
+            if who == "sb3":
+                runs[who] = sb3_run(env_id, args.frames, args.seed)
+            else:
+                runs[who] = beta_rl_run(args.env, args.frames, args.dist, args.seed, args.overrides)
+        (ours_job, ours_proc), (sb3_job, sb3_proc) = runs["beta-rl"], runs["sb3"]
+        ratios.append(ours_job / sb3_job)
+        print(
+            f"round {r + 1} ({' then '.join(order)}), load {os.getloadavg()[0]:.1f}: "
+            f"beta-rl {ours_job:,.0f} frames/s (process {ours_proc:,.0f}), "
+            f"SB3 {sb3_job:,.0f} frames/s (process {sb3_proc:,.0f}); "
+            f"ratio job {ours_job / sb3_job:.2f}x, process {ours_proc / sb3_proc:.2f}x",
+            flush=True,
+        )
+    print(
+        f"ratio beta-rl / SB3 (training job), median of {args.rounds}: {statistics.median(ratios):.2f}x"
+    )
+
+
+if __name__ == "__main__":
+    main()
