@@ -154,7 +154,7 @@ def test_evaluate_returns_the_mean_first_episode_return(env_id, horizon):
     torch.manual_seed(0)
     obs_dim = env_a.observation_spec["observation"].shape[-1]
     actor = make_actor(nn.Linear(obs_dim, 2), env_a.action_spec_unbatched, "beta")
-    got = evaluate(env_a, actor, horizon)
+    got = evaluate(env_a, actor, horizon)["eval/return"]
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env_b.rollout(horizon, actor, break_when_any_done=False)
     reward, done = td["next", "reward"].squeeze(-1), td["next", "done"].squeeze(-1).int()

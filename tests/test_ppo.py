@@ -303,3 +303,63 @@ def test_ppo_solves_inverted_pendulum(tmp_path, dist):
     train(cfg, tmp_path)
     evals = read_metrics(tmp_path)["eval/return"]
     assert evals[-1][1] == pytest.approx(1000.0), evals
+
+
+def test_evaluation_reports_length_forward_velocity_and_distance_on_hopper():
+    """Evaluation on Hopper-v5 (a real MuJoCo task): the episode lengths, the mean of the info's
+    x_velocity and the distance equal those of the same deterministic episodes run with
+    gymnasium directly, where the distance is the torso's change of x position (qpos[0])."""
+    import gymnasium as gym
+    import numpy as np
+
+    from beta_rl.trainers.common import evaluate, make_eval_env
+
+    cfg = compose_config(*TINY, "env=hopper", "dist=beta")
+    torch.manual_seed(1)
+    algo = PPO(cfg, torch.device("cpu"))
+    with torch.no_grad():  # a policy that moves and falls at different steps (39, 72, 115)
+        for p in algo.step.params:
+            p.add_(2.0 * torch.randn_like(p))
+    env = make_eval_env(cfg.env, 3, seed=7)
+    got = evaluate(env, algo.actor, 1000)
+    env.close()
+    lengths, velocities, distances = [], [], []
+    for i in range(3):
+        ref = gym.make("Hopper-v5")
+        obs, _ = ref.reset(seed=7 + i)
+        x0, v, steps = float(ref.unwrapped.data.qpos[0]), [], 0
+        for _ in range(1000):
+            with torch.no_grad():
+                mean = algo.step.dist([torch.as_tensor(obs, dtype=torch.float32)[None]]).mean
+            action = np.clip(mean[0].numpy(), ref.action_space.low, ref.action_space.high)
+            obs, _, terminated, truncated, info = ref.step(action)
+            v.append(info["x_velocity"])
+            steps += 1
+            if terminated or truncated:
+                break
+        lengths.append(steps)
+        velocities.append(np.mean(v))
+        distances.append(float(ref.unwrapped.data.qpos[0]) - x0)
+        ref.close()
+    assert min(lengths) < 1000 and len(set(lengths)) > 1  # episodes that end, not all alike
+    assert got["eval/episode_length"] == pytest.approx(np.mean(lengths))
+    # float32 against float64 observations: chaotic steps part slightly (1e-3)
+    assert got["eval/x_velocity"] == pytest.approx(np.mean(velocities), rel=1e-2)
+    assert got["eval/distance"] == pytest.approx(np.mean(distances), rel=1e-2)
+    assert abs(got["eval/distance"]) > 1e-3
+
+
+def test_training_logs_the_evaluation_behaviour(tmp_path):
+    """A run logs eval/episode_length beside eval/return, and eval/x_velocity and eval/distance
+    on a locomotion task (Hopper) only; the pendulum has no forward velocity."""
+    hopper = tmp_path / "hopper"
+    train(compose_config(*TINY, "env=hopper", "logger=csv"), hopper)
+    series = read_metrics(hopper)
+    for key in ("eval/return", "eval/episode_length", "eval/x_velocity", "eval/distance"):
+        assert [f for f, _ in series[key]] == [0, 128], key
+    assert all(1 <= v <= 1000 for _, v in series["eval/episode_length"])
+    pendulum = tmp_path / "pendulum"
+    train(compose_config(*TINY, "logger=csv"), pendulum)
+    series = read_metrics(pendulum)
+    assert [v for _, v in series["eval/episode_length"]] == [200.0, 200.0]
+    assert "eval/x_velocity" not in series and "eval/distance" not in series

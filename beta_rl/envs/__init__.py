@@ -18,6 +18,7 @@ MuJoCo), ``RewardSum`` (``episode_reward``) and ``StepCounter`` (``step_count``)
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from functools import partial
 
 import gymnasium as gym
@@ -101,7 +102,11 @@ def _gym_factory(env_id: str, kwargs: dict) -> gym.Env:
 
 
 def make_env(
-    cfg: DictConfig, num_envs: int = 1, seed: int | None = None, device: str | torch.device = "cpu"
+    cfg: DictConfig,
+    num_envs: int = 1,
+    seed: int | None = None,
+    device: str | torch.device = "cpu",
+    info_keys: Sequence[str] = (),
 ) -> TransformedEnv:
     """Build a batch of ``num_envs`` copies of the task described by an ``env/*.yaml`` config.
 
@@ -110,6 +115,9 @@ def make_env(
         num_envs: the batch size.
         seed: seeds the copies ``seed, seed + 1, ...``; ``None`` leaves them unseeded.
         device: where the TensorDicts are put (the simulation runs on CPU).
+        info_keys: entries of a gymnasium task's step ``info`` returned as entries of the
+            step's TensorDict (:class:`~beta_rl.envs.gym_batch.GymBatchEnv`), e.g. the
+            ``x_velocity`` that evaluation reports for the locomotion tasks.
 
     Returns:
         A ``TransformedEnv`` with ``batch_size=[num_envs]``.
@@ -130,7 +138,10 @@ def make_env(
             f"env.id={cfg.id}: not a registered gymnasium environment ({err})"
         ) from None
     base = GymBatchEnv(
-        [partial(_gym_factory, cfg.id, kwargs) for _ in range(num_envs)], cfg.id, device=device
+        [partial(_gym_factory, cfg.id, kwargs) for _ in range(num_envs)],
+        cfg.id,
+        device=device,
+        info_keys=info_keys,
     )
     spec = base.action_spec
     transforms: list[Transform] = []

@@ -52,6 +52,10 @@ class GymBatchEnv(EnvBase):
             ``TimeLimit``, as ``gymnasium.make`` gives it).
         env_id: the task's name, for error messages.
         device: where the returned TensorDicts are put (the simulation runs on CPU).
+        info_keys: entries of each step's ``info`` (numbers, e.g. MuJoCo's ``x_velocity``) to
+            return as float32 ``[B, 1]`` entries of the same name (as TorchRL's
+            ``GymWrapper.set_info_dict_reader``); 0 after a reset. A step whose ``info`` lacks
+            one raises.
 
     Copy ``i`` is seeded with ``seed + i`` at the first reset after ``set_seed(seed)``.
     """
@@ -63,10 +67,14 @@ class GymBatchEnv(EnvBase):
         factories: Sequence[Callable[[], gym.Env]],
         env_id: str = "",
         device: str | torch.device = "cpu",
+        info_keys: Sequence[str] = (),
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([len(factories)]))
         self.envs = [make() for make in factories]
         first = self.envs[0]
+        self.info_keys = tuple(info_keys)
+        #: Seconds of simulated time per step (MuJoCo's ``dt``), None where the task has none.
+        self.dt = getattr(first.unwrapped, "dt", None)
         name = env_id or str(first.spec.id if first.spec else type(first.unwrapped).__name__)
         obs_space, act_space = first.observation_space, first.action_space
         if not isinstance(obs_space, gym.spaces.Box):
@@ -76,7 +84,8 @@ class GymBatchEnv(EnvBase):
             )
         n = len(self.envs)
         self._obs_shape = obs_space.shape
-        self.observation_spec = Composite(observation=_box_spec(obs_space, n), shape=(n,))
+        info = {k: Unbounded(shape=(n, 1), dtype=torch.float32) for k in self.info_keys}
+        self.observation_spec = Composite(observation=_box_spec(obs_space, n), **info, shape=(n,))
         if isinstance(act_space, gym.spaces.Box):
             self.action_spec = _box_spec(act_space, n)
             self._action_dtype = act_space.dtype
@@ -114,9 +123,11 @@ class GymBatchEnv(EnvBase):
             self._seeds[i] = None
         self._obs = obs
         false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+        info = {k: torch.zeros(n, 1, device=self.device) for k in self.info_keys}
         return TensorDict(
             {
                 "observation": self._tensor(obs),
+                **info,
                 "done": false,
                 "terminated": false.clone(),
                 "truncated": false.clone(),
@@ -134,13 +145,19 @@ class GymBatchEnv(EnvBase):
         reward = np.empty((n, 1), dtype=np.float32)
         terminated = np.empty((n, 1), dtype=bool)
         truncated = np.empty((n, 1), dtype=bool)
+        info = np.empty((len(self.info_keys), n, 1), dtype=np.float32)
         for i, env in enumerate(self.envs):
-            obs[i], reward[i, 0], terminated[i, 0], truncated[i, 0], _ = env.step(actions[i])
+            obs[i], reward[i, 0], terminated[i, 0], truncated[i, 0], step_info = env.step(
+                actions[i]
+            )
+            for j, key in enumerate(self.info_keys):
+                info[j, i, 0] = step_info[key]
         self._obs = obs
         terminated_t, truncated_t = self._tensor(terminated), self._tensor(truncated)
         return TensorDict(
             {
                 "observation": self._tensor(obs),
+                **{k: self._tensor(info[j]) for j, k in enumerate(self.info_keys)},
                 "reward": self._tensor(reward),
                 "done": terminated_t | truncated_t,
                 "terminated": terminated_t,

@@ -42,6 +42,7 @@ __all__ = [
     "mlp_actor_critic",
     "evaluate",
     "make_collector",
+    "make_eval_env",
     "num_workers",
     "policy_metrics",
     "record_video",
@@ -365,27 +366,53 @@ def policy_metrics(
     return metrics
 
 
+def make_eval_env(env_cfg: DictConfig, episodes: int, seed: int) -> EnvBase:
+    """The evaluation env: ``episodes`` copies of the task, with the step ``info`` entry of its
+    forward velocity (``env.forward_velocity``, e.g. MuJoCo's ``x_velocity``) where it has one."""
+    velocity = env_cfg.get("forward_velocity")
+    return make_env(env_cfg, num_envs=episodes, seed=seed, info_keys=[velocity] if velocity else [])
+
+
 @torch.no_grad()
-def evaluate(env: EnvBase, actor, max_steps: int) -> float:
-    """Mean return of the first episode of every copy in ``env`` under the deterministic policy
-    (``deterministic_sample``: the mean action). Stops as soon as every copy has finished one
-    episode, or after ``max_steps`` steps."""
+def evaluate(env: EnvBase, actor, max_steps: int) -> dict[str, float]:
+    """The first episode of every copy in ``env`` under the deterministic policy
+    (``deterministic_sample``: the mean action), stopped as soon as every copy has finished one
+    episode, or after ``max_steps`` steps.
+
+    Returns:
+        Means over the copies: ``eval/return`` and ``eval/episode_length`` (steps); where the env
+        returns a forward velocity (:func:`make_eval_env`; a locomotion task's ``x_velocity``,
+        the velocity its reward pays for), also ``eval/x_velocity``, its mean over the
+        episode's steps, and ``eval/distance``, the distance it travelled forward (Σ v·dt, in
+        the task's length unit): a policy that stands still scores 0 on both, whatever its
+        return.
+    """
+    base = getattr(env, "base_env", env)
+    keys = getattr(base, "info_keys", ())
+    velocity = keys[0] if keys else None
     td = env.reset()
     n = env.batch_size.numel()
-    returns = torch.zeros(n)
+    returns, lengths, travelled = torch.zeros(n), torch.zeros(n), torch.zeros(n)
     finished = torch.zeros(n, dtype=torch.bool)
     device = next(actor.parameters()).device
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(max_steps):
             td = actor(td.to(device)).to(env.device)
             td, td_next = env.step_and_maybe_reset(td)
-            reward = td["next", "reward"].reshape(n).cpu()
-            returns += torch.where(finished, torch.zeros_like(reward), reward)
+            running = (~finished).float()  # this step belongs to each copy's first episode
+            returns += running * td["next", "reward"].reshape(n).cpu()
+            lengths += running
+            if velocity is not None:
+                travelled += running * td["next", velocity].reshape(n).cpu()
             finished |= td["next", "done"].reshape(n).cpu()
             if finished.all():
                 break
             td = td_next
-    return returns.mean().item()
+    metrics = {"eval/return": returns.mean().item(), "eval/episode_length": lengths.mean().item()}
+    if velocity is not None:
+        metrics["eval/x_velocity"] = (travelled / lengths).mean().item()
+        metrics["eval/distance"] = (travelled * base.dt).mean().item()
+    return metrics
 
 
 def _render_env(env_cfg: DictConfig) -> gym.Env:

@@ -29,7 +29,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from beta_rl.checkpoint import LAST, restore_training, save_training
-from beta_rl.envs import make_env, max_episode_steps
+from beta_rl.envs import max_episode_steps
 from beta_rl.errors import ConfigError, TrainingDiverged
 from beta_rl.models import Networks
 from beta_rl.trainers import common
@@ -41,6 +41,7 @@ from beta_rl.trainers.common import (
     ensure_finite,
     episode_metrics,
     evaluate,
+    make_eval_env,
     policy_metrics,
     record_video,
 )
@@ -261,7 +262,7 @@ def run(
         )
 
     collector = algo.make_collector(iterations * per_batch, seed + iteration)
-    eval_env = make_env(cfg.env, num_envs=int(cfg.eval.episodes), seed=seed + 10_000)
+    eval_env = make_eval_env(cfg.env, int(cfg.eval.episodes), seed + 10_000)
     horizon = max_episode_steps(cfg.env)
     log_every, eval_every, ckpt_every = (
         max(1, int(interval) // per_batch)
@@ -276,8 +277,9 @@ def run(
     progress = Progress(total)
     progress.update(frames)
     if frames == 0:  # the untrained policy: the curves' start
-        last_eval = evaluate(eval_env, algo.actor, horizon)
-        logger.log({"eval/return": last_eval}, 0)
+        evaluation = evaluate(eval_env, algo.actor, horizon)
+        last_eval = evaluation["eval/return"]
+        logger.log(evaluation, 0)
     window = Window(counters())
     stopping = False
     t_collect = time.perf_counter()
@@ -304,8 +306,9 @@ def run(
                 progress.set_return(metrics.get("train/episode_return"))
                 window = Window(counters())
             if iteration % eval_every == 0 or last:
-                last_eval = evaluate(eval_env, algo.actor, horizon)
-                logger.log({"eval/return": last_eval}, frames)
+                evaluation = evaluate(eval_env, algo.actor, horizon)
+                last_eval = evaluation["eval/return"]
+                logger.log(evaluation, frames)
                 progress.set_eval(last_eval)
             if iteration % ckpt_every == 0 or last or stopping:
                 checkpoint()

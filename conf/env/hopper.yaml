@@ -2,3 +2,4 @@
 name: hopper
 id: Hopper-v5
 total_frames: 1000000  # default budget
+forward_velocity: x_velocity  # step info entry: evaluation logs eval/x_velocity and eval/distance
