@@ -34,6 +34,15 @@ PRESETS = {
     "fig4_2_trpo": ("trpo", {"dist": "beta,gaussian", "seed": "0,1,2,3,4,5,6,7,8,9"}),
     "fig4_2_acer": ("acer", {"dist": "beta,gaussian", "seed": "0,1,2,3,4,5,6,7,8,9"}),
     "fig4_3": ("acer", {"replay_ratio": "0.25,1,4", "dist": "beta,gaussian", "seed": "0,1,2,3,4"}),
+    "mujoco_ppo": (
+        "ppo",
+        {
+            "env": "hopper,walker2d,halfcheetah,ant,humanoid,inverted_double_pendulum,"
+            "inverted_pendulum,swimmer,reacher",
+            "dist": "beta,gaussian",
+            "seed": "0,1,2,3,4,5,6,7,8,9",
+        },
+    ),
 }
 
 
@@ -61,6 +70,28 @@ def test_presets_compose_validate_and_state_their_grid(name, scale):
         assert cfg.total_frames <= 2000
     if name == "fig4_3":
         assert cfg.env.name == "atv" and cfg.model.name == "conv"
+
+
+def test_mujoco_ppo_preset_covers_its_nine_tasks():
+    """+experiment=mujoco_ppo: every swept task composes and validates at 1M frames with PPO's
+    defaults, has its threshold fixed in the preset, and the locomotion tasks report their
+    forward velocity (eval/x_velocity, eval/distance)."""
+    preset = OmegaConf.load(Path(conf.__file__).parent / "experiment" / "mujoco_ppo.yaml")
+    tasks = str(preset.hydra.sweeper.params.env).split(",")
+    assert len(tasks) == 9 and set(preset.experiment.thresholds) == set(tasks)
+    for task in tasks:
+        cfg = compose_config("+experiment=mujoco_ppo", f"env={task}", "dist=gaussian")
+        OmegaConf.resolve(cfg)
+        validate(cfg)
+        assert cfg.env.id.endswith("-v5") and cfg.total_frames == 1_000_000
+        assert (cfg.algo.frames_per_batch, cfg.algo.epochs, cfg.algo.minibatch_size) == (
+            2048,
+            10,
+            64,
+        )
+        assert cfg.dist.clip == "env" and cfg.algo.compile
+        locomotion = task not in ("inverted_double_pendulum", "inverted_pendulum", "reacher")
+        assert (cfg.env.get("forward_velocity") == "x_velocity") == locomotion, task
 
 
 def test_acer_presets_draw_the_learning_rate_log_uniformly_from_the_seed():
