@@ -9,7 +9,10 @@ and the same number of frames. SB3's figure is timed around ``learn`` (after its
 model's construction); beta-rl's over the training job (the summary line's seconds: after the
 imports; the collector's start, the first compile, checkpoints and the first and last
 evaluation, one episode each, included). Each side's whole-process rate (Python's start and the
-imports included) is printed too.
+imports included) is printed too, and its rate per CPU second of the whole process (user +
+system time of it and the processes it waited for, such as inductor's compile workers): on a
+shared machine the wall-clock rates move with the load of other work, the CPU-time ones much
+less.
 
     python benchmarks/ppo_throughput.py --env inverted_double_pendulum
     python benchmarks/ppo_throughput.py --env humanoid --rounds 2
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -58,28 +62,33 @@ print("sb3", model.num_timesteps, time.perf_counter() - start)
 """
 
 
-def sb3_run(env_id: str, frames: int, seed: int) -> tuple[float, float]:
-    """SB3's PPO in a fresh process: frames/s over ``learn`` and over the whole process."""
+def _timed(command: list[str]) -> tuple[str, float, float]:
+    """Run ``command``: its stdout, wall seconds and CPU seconds (user + system, with the
+    processes it waited for)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    result = subprocess.run(
-        [sys.executable, "-c", SB3_JOB, env_id, str(frames), str(seed)],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
+    result = subprocess.run(command, check=True, capture_output=True, text=True)
     wall = time.perf_counter() - start
-    _, done, seconds = result.stdout.split()[-3:]
-    return int(done) / float(seconds), int(done) / wall
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return result.stdout, wall, cpu
+
+
+def sb3_run(env_id: str, frames: int, seed: int) -> tuple[float, float, float]:
+    """SB3's PPO in a fresh process: frames/s over ``learn``, over the whole process and per
+    CPU second of the process."""
+    out, wall, cpu = _timed([sys.executable, "-c", SB3_JOB, env_id, str(frames), str(seed)])
+    _, done, seconds = out.split()[-3:]
+    return int(done) / float(seconds), int(done) / wall, int(done) / cpu
 
 
 def beta_rl_run(
     env: str, frames: int, dist: str, seed: int, extra: list[str]
-) -> tuple[float, float]:
+) -> tuple[float, float, float]:
     """``beta-rl algo=ppo`` in a fresh process, as a user runs it: frames/s over the training job
-    (the summary line's seconds) and over the whole process."""
+    (the summary line's seconds), over the whole process and per CPU second of the process."""
     with tempfile.TemporaryDirectory() as run_dir:
-        start = time.perf_counter()
-        result = subprocess.run(
+        out, wall, cpu = _timed(
             [
                 sys.executable,
                 str(ROOT / "cli.py"),
@@ -93,17 +102,13 @@ def beta_rl_run(
                 "eval.episodes=1",
                 f"hydra.run.dir={run_dir}",
                 *extra,
-            ],
-            check=True,
-            capture_output=True,
-            text=True,
+            ]
         )
-        wall = time.perf_counter() - start
-    summary = [line for line in result.stdout.splitlines() if line.startswith("beta-rl: done")]
+    summary = [line for line in out.splitlines() if line.startswith("beta-rl: done")]
     parts = summary[-1].split(" | ")
     done = int(parts[2].split()[0])
     job = float(parts[3].removesuffix(" s"))
-    return done / job, done / wall
+    return done / job, done / wall, done / cpu
 
 
 def main() -> None:
@@ -123,7 +128,7 @@ def main() -> None:
         f"load average {os.getloadavg()[0]:.1f}"
     )
     print(f"task {env_id}, {args.frames} frames, dist={args.dist} {' '.join(args.overrides)}")
-    ratios = []
+    ratios, cpu_ratios = [], []
     for r in range(args.rounds):
         runs = {}
         order = ("sb3", "beta-rl") if r % 2 == 0 else ("beta-rl", "sb3")
@@ -132,17 +137,20 @@ def main() -> None:
                 runs[who] = sb3_run(env_id, args.frames, args.seed)
             else:
                 runs[who] = beta_rl_run(args.env, args.frames, args.dist, args.seed, args.overrides)
-        (ours_job, ours_proc), (sb3_job, sb3_proc) = runs["beta-rl"], runs["sb3"]
+        (ours_job, ours_proc, ours_cpu), (sb3_job, sb3_proc, sb3_cpu) = runs["beta-rl"], runs["sb3"]
         ratios.append(ours_job / sb3_job)
+        cpu_ratios.append(ours_cpu / sb3_cpu)
         print(
             f"round {r + 1} ({' then '.join(order)}), load {os.getloadavg()[0]:.1f}: "
-            f"beta-rl {ours_job:,.0f} frames/s (process {ours_proc:,.0f}), "
-            f"SB3 {sb3_job:,.0f} frames/s (process {sb3_proc:,.0f}); "
-            f"ratio job {ours_job / sb3_job:.2f}x, process {ours_proc / sb3_proc:.2f}x",
+            f"beta-rl {ours_job:,.0f} frames/s (process {ours_proc:,.0f}, per CPU s "
+            f"{ours_cpu:,.0f}), SB3 {sb3_job:,.0f} frames/s (process {sb3_proc:,.0f}, per CPU s "
+            f"{sb3_cpu:,.0f}); ratio job {ours_job / sb3_job:.2f}x, process "
+            f"{ours_proc / sb3_proc:.2f}x, CPU time {ours_cpu / sb3_cpu:.2f}x",
             flush=True,
         )
     print(
-        f"ratio beta-rl / SB3 (training job), median of {args.rounds}: {statistics.median(ratios):.2f}x"
+        f"ratio beta-rl / SB3, median of {args.rounds} rounds: training job "
+        f"{statistics.median(ratios):.2f}x, CPU time {statistics.median(cpu_ratios):.2f}x"
     )
 
 
