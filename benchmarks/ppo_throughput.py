@@ -16,6 +16,12 @@ less.
 
     python benchmarks/ppo_throughput.py --env inverted_double_pendulum
     python benchmarks/ppo_throughput.py --env humanoid --rounds 2
+    python benchmarks/ppo_throughput.py --env humanoid --steps   # the minibatch step alone
+
+``--steps`` times one minibatch step (loss, gradient, norm clipping, Adam) on a collected
+batch, in this process, per CPU second, rounds alternating: ``ClipPPOLoss`` called on TensorDict
+minibatches with ``backward`` (the update before the plain-tensor step), the plain-tensor step
+eager, and compiled.
 
 Needs stable-baselines3 (``pip install stable-baselines3``).
 """
@@ -111,6 +117,60 @@ def beta_rl_run(
     return done / job, done / wall, done / cpu
 
 
+def step_rates(env: str, dist: str, rounds: int, steps: int = 320) -> None:
+    """Print the minibatch step's CPU milliseconds, three ways (see the module docstring)."""
+    sys.path.insert(0, str(ROOT))
+    from hydra import compose, initialize_config_module
+
+    from beta_rl.trainers.ppo import PPO, MinibatchStep
+
+    torch.set_num_threads(1)
+    with initialize_config_module("beta_rl.conf", version_base=None):
+        cfg = compose("config", [f"env={env}", "algo=ppo", f"dist={dist}", "logger=none"])
+    algo = PPO(cfg, torch.device("cpu"))
+    collector = algo.make_collector(algo.frames_per_batch, 0)
+    batch = next(iter(collector))
+    collector.shutdown()
+    batch = batch.reshape(-1, batch.shape[-1])
+    with torch.no_grad():
+        algo.gae(batch)
+    flat = batch.reshape(-1)
+    eager = MinibatchStep(algo.loss, max_grad_norm=0.5, compile=False)
+    compiled = algo.step
+    data = compiled.tensors(flat)
+    n, size = flat.numel(), 64
+
+    def reference(index: torch.Tensor) -> None:
+        out = algo.loss(flat[index])
+        algo.optim.zero_grad(set_to_none=True)
+        (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+        torch.nn.utils.clip_grad_norm_(compiled.params, 0.5)
+        algo.optim.step()
+
+    def plain(step: MinibatchStep):
+        def run(index: torch.Tensor) -> None:
+            grads, _ = step(MinibatchStep.rows(data, index))
+            for p, g in zip(step.params, grads, strict=True):
+                p.grad = g
+            algo.optim.step()
+
+        return run
+
+    ways = {"ClipPPOLoss on TensorDicts": reference, "plain eager": plain(eager)}
+    start = time.perf_counter()
+    plain(compiled)(torch.arange(size))
+    print(f"first compiled step (compiles): {time.perf_counter() - start:.1f} s wall")
+    ways["plain compiled"] = plain(compiled)
+    for r in range(rounds):
+        line = []
+        for name, run in ways.items() if r % 2 == 0 else reversed(ways.items()):
+            start = time.process_time()
+            for i in range(steps):
+                run(torch.randperm(n)[:size] if i % 32 == 0 else torch.arange(size) + i % 32)
+            line.append(f"{name} {(time.process_time() - start) / steps * 1e3:.2f} ms")
+        print(f"round {r + 1}, CPU time per minibatch step: " + ", ".join(line), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", choices=sorted(ENVS), default="inverted_double_pendulum")
@@ -118,6 +178,7 @@ def main() -> None:
     parser.add_argument("--dist", default="gaussian", help="beta-rl's policy (SB3's: gaussian)")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", action="store_true", help="time the minibatch step alone")
     parser.add_argument(
         "overrides", nargs="*", help="more beta-rl overrides, e.g. algo.compile=false"
     )
@@ -127,6 +188,10 @@ def main() -> None:
         f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"load average {os.getloadavg()[0]:.1f}"
     )
+    if args.steps:
+        print(f"task {env_id}, dist={args.dist}")
+        step_rates(args.env, args.dist, args.rounds)
+        return
     print(f"task {env_id}, {args.frames} frames, dist={args.dist} {' '.join(args.overrides)}")
     ratios, cpu_ratios = [], []
     for r in range(args.rounds):

@@ -363,3 +363,22 @@ def test_training_logs_the_evaluation_behaviour(tmp_path):
     series = read_metrics(pendulum)
     assert [v for _, v in series["eval/episode_length"]] == [200.0, 200.0]
     assert "eval/x_velocity" not in series and "eval/distance" not in series
+
+
+@pytest.mark.slow
+def test_ppo_beta_solves_inverted_double_pendulum(tmp_path):
+    """PPO with the Beta policy at its defaults (compiled step) holds InvertedDoublePendulum's
+    pole pair up (>= 9,000 of the task's ~9,360) at the end of 300,000 frames, the learning
+    rate annealed over them. In this project's 1M-frame runs (docs/results/ppo.md) Beta passed
+    9,000 at 155,648-180,224 frames on seeds 0-2."""
+    cfg = compose_config(
+        "algo=ppo",
+        "env=inverted_double_pendulum",
+        "dist=beta",
+        "total_frames=300000",
+        "logger=csv",
+        "eval.interval_frames=20000",
+    )
+    train(cfg, tmp_path)
+    evals = read_metrics(tmp_path)["eval/return"]
+    assert evals[-1][1] >= 9000, evals
