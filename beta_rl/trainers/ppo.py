@@ -25,7 +25,9 @@ the Gaussian's §3.2 approaches keep their meaning (``clip=env``: the unclipped 
 ``clip=action``: the clipped one). Its entropy term is ``dist.entropy()`` where the class has one
 (ScaledBeta, BoundedNormal, TruncatedNormal, BetaMixture's lower bound) and otherwise a
 reparameterized one-sample estimate (``rsample_and_log_prob``, TanhNormal):
-:func:`~beta_rl.distributions.policy_entropy`, as ``ClipPPOLoss`` computes it. The logged KL is
+:func:`~beta_rl.distributions.policy_entropy`, as ``ClipPPOLoss`` computes it (where an analytic
+entropy is not finite ``ClipPPOLoss`` takes a sample estimate instead; here the run stops as
+diverged). The logged KL is
 :func:`~beta_rl.distributions.policy_kl` between the behaviour policy (rebuilt from the stored
 parameters) and the updated one, analytic where one is registered.
 """
@@ -102,8 +104,10 @@ class MinibatchStep:
         compile: ``torch.compile`` the losses, their gradient (``torch.func.grad`` over
             ``functional_call``: the backward pass is part of the graph) and the clipping as one
             graph. Random draws keep eager's generator (inductor's ``fallback_random``). The first
-            call compiles (seconds), a new minibatch shape compiles again; if the first compile
-            fails (e.g. no C++ compiler), a warning says so and the eager step runs.
+            call compiles (10–40 s on 2 loaded CPU cores), a new minibatch shape compiles again;
+            if the first compile fails (no C++ compiler; a distribution that branches on data,
+            as TorchRL's ``TruncatedNormal`` does, so that the graph would break), a warning
+            says so and the eager step runs.
 
     Raises:
         ValueError: for an actor or critic whose layout this class does not know (one
