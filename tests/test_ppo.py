@@ -369,8 +369,9 @@ def test_training_logs_the_evaluation_behaviour(tmp_path):
 def test_ppo_beta_solves_inverted_double_pendulum(tmp_path):
     """PPO with the Beta policy at its defaults (compiled step) reaches 9,000 on
     InvertedDoublePendulum (of the task's ~9,360) within 400,000 frames, the learning rate
-    annealed over them. With 300,000 (seed 0) it reached 9,358 at 276,480 frames but ended at
-    8,361, the faster annealing having slowed it; in this project's 1M-frame runs
+    annealed over them: on seed 0 it passed 9,000 at 221,184 frames and held 9,359 to the end
+    (11 minutes on the loaded 2-core machine). With 300,000 it reached 9,358 at 276,480 frames
+    but ended at 8,361, the faster annealing having slowed it; in this project's 1M-frame runs
     (docs/results/ppo.md) Beta passed 9,000 at 155,648-180,224 frames on seeds 0-2."""
     cfg = compose_config(
         "algo=ppo",
