@@ -3,7 +3,7 @@
 Prints vehicle-steps per second of ``OffRoadEnv`` (``step_and_maybe_reset`` with random actions:
 the physics, the rewards, the per-vehicle resets with new procedural maps, and the local-map
 extraction) at several batch sizes, and of ``gymnasium.make("beta_rl/OffRoad-v0")`` stepped one
-vehicle at a time. Target (issue 5): at least 200,000 vehicle-steps/s at B = 1024 on 2 CPU cores.
+vehicle at a time. Target: at least 200,000 vehicle-steps/s at B = 1024 on 2 CPU cores.
 
     python benchmarks/offroad_throughput.py [--batch 1024] [--seconds 5]
 """

@@ -137,12 +137,16 @@ def safe_load(path: str | Path, what: str = "resume") -> Any:
         ):
             warnings.simplefilter("ignore")  # "Detected pickle protocol 4" on a plain pickle
             return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:  # a plain pickle (not a torch zip) with a global
+    except pickle.UnpicklingError as err:  # not a torch zip: a plain pickle, or no pickle
         found = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
+        if found is None:  # the restricted unpickler stopped at the first thing it does not know
+            raise ConfigError(
+                f"{what}={path}: not a readable checkpoint (UnpicklingError; nothing in it ran)"
+            ) from None
         raise ConfigError(
             f"{what}={path}: refused: the file carries pickled code or objects "
-            f"({found.group(1) if found else 'a pickle torch.load refuses'}), which beta-rl never loads; "
-            "allowed: a checkpoint that beta-rl wrote"
+            f"({found.group(1)}), which beta-rl never loads; allowed: a checkpoint that beta-rl "
+            "wrote"
         ) from None
     except Exception as err:  # truncated, or not a torch file
         raise ConfigError(

@@ -180,8 +180,8 @@ class ScaledBeta(D.Distribution):
         Actions at (or, by rounding, just beyond) the bounds are clamped into the open unit interval,
         so the result is finite for every action in ``[low, high]``. Computed in float64 and
         returned in the inputs' dtype: log f = (α − 1)·log x + (β − 1)·log(1 − x) − log B(α, β) is
-        a sum of terms of size ~α·log α that cancel to a few units, so float32 lost 1e-2 at
-        α = β = 1e4 and 1 at 1e6 (issue 17).
+        a sum of terms of size ~α·log α that cancel to a few units, which float32 cannot hold for
+        large α, β.
         """
         if self._validate_args:
             self._validate_sample(value)
@@ -562,8 +562,8 @@ def _kl_truncated_normal(p: TruncatedNormal, q: TruncatedNormal) -> torch.Tensor
     tail included) and returned in the inputs' dtype; twice differentiable in both sides'
     parameters, so TRPO's Fisher-vector product is the Fisher matrix (positive semi-definite)
     and ACER's k = ∇φ KL is exact. TorchRL registers no KL for it: without this one TRPO fell
-    back to a sample estimate whose Hessian was indefinite on small batches, and ACER to a
-    one-sample k (issue 17)."""
+    back to a sample estimate whose Hessian is indefinite on small batches, and ACER to a
+    one-sample k."""
     if p.low.shape != q.low.shape or not (
         torch.equal(p.low, q.low) and torch.equal(p.high, q.high)
     ):

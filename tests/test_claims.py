@@ -152,9 +152,9 @@ def test_the_earlier_flags_are_subcommands(tmp_path, capsys):
     assert exit_.value.code == 2 and err.count("\n") == 1 and "missing.csv" in err
 
 
-#: Intervals in the README's results that come from curves no docs/results page tabulates (the
+#: Intervals in the results pages' prose that come from curves no docs/results table holds (the
 #: diagnostic MountainCar seeds, the 8-seed and the pre-stage-2 states of two claims): listed so
-#: that any other interval typed into the README fails below.
+#: that any other interval typed into a page fails below.
 NOT_TABULATED = {
     "97.5 [97.2, 97.8]",
     "19,968 [19,968, 24,960]",
@@ -165,18 +165,22 @@ NOT_TABULATED = {
     "0.3 [94.4, 94.8]",
     "0.81 [0.58, 1.00]",
 }
+INTERVAL = r"-?[\d,]+(?:\.\d+)?"
+INTERVAL = rf"{INTERVAL} \[{INTERVAL}, {INTERVAL}\]"
 
 
-def test_every_interval_in_the_readmes_results_is_a_generated_one():
-    """Each ``x [lo, hi]`` of the README's Results is in claims.md or in a docs/results table
-    (those tables are regenerated from their curves by test_report.py's slow test)."""
-    readme = (ROOT / "README.md").read_text()
-    results = readme[readme.index("## Results") : readme.index("## Layout")]
-    pages = "".join(p.read_text() for p in (ROOT / "docs" / "results").glob("*.md"))
-    number = r"-?[\d,]+(?:\.\d+)?"
-    found = set(re.findall(rf"{number} \[{number}, {number}\]", results))
-    assert found - NOT_TABULATED <= set(re.findall(rf"{number} \[{number}, {number}\]", pages))
-    assert found >= NOT_TABULATED  # a listed one gone from the README leaves the list
+def test_every_interval_in_the_readme_and_the_results_pages_is_a_generated_one():
+    """Each ``x [lo, hi]`` of the README is claims.md's, and each of the results pages' prose is
+    in claims.md or in a docs/results table (those tables are regenerated from their curves by
+    test_report.py's slow test)."""
+    tables = "".join(p.read_text() for p in (ROOT / "docs" / "results").glob("*.md"))
+    generated = set(re.findall(INTERVAL, tables))
+    claims = set(re.findall(INTERVAL, (ROOT / "docs" / "results" / "claims.md").read_text()))
+    assert set(re.findall(INTERVAL, (ROOT / "README.md").read_text())) <= claims
+    pages = "".join(p.read_text() for p in (ROOT / "docs" / "results-pages").glob("*.md"))
+    found = set(re.findall(INTERVAL, pages))
+    assert found - NOT_TABULATED <= generated
+    assert found >= NOT_TABULATED  # a listed one gone from the pages leaves the list
 
 
 def test_the_numbers_in_the_prose_of_c5_and_c6_are_the_curves():
@@ -198,5 +202,5 @@ def test_the_numbers_in_the_prose_of_c5_and_c6_are_the_curves():
     assert f"(by {last:,.0f} frames)" in (ROOT / "docs" / "results" / "fig4_2_trpo.md").read_text()
     shares = np.sort(per_run(groups("fig4_2_acer")[("inverted_pendulum", "gaussian")]).fallback)
     top = ", ".join(f"{s:.2f}" for s in shares[-3:])
-    readme = " ".join((ROOT / "README.md").read_text().split())
-    assert f"(shares {top})" in readme and f"{shares.mean():.0%} of their later" in readme
+    page = " ".join((ROOT / "docs" / "results-pages" / "fig4_2_acer.md").read_text().split())
+    assert f"(shares {top})" in page and f"{shares.mean():.0%} of their later" in page

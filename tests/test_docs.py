@@ -192,9 +192,12 @@ def test_hydra_flags_of_the_docs_work(main, tmp_path):
 def _report_options(capsys) -> set[str]:
     from beta_rl import report
 
-    with pytest.raises(SystemExit):
-        report.main(["--help"])
-    return set(re.findall(r"(--[a-z][\w-]*)", capsys.readouterr().out))
+    options: set[str] = set()
+    for command in ([], ["table"], ["claims"], ["tuning"], ["rollouts"]):
+        with pytest.raises(SystemExit):
+            report.main([*command, "--help"])
+        options |= set(re.findall(r"(--[a-z][\w-]*)", capsys.readouterr().out))
+    return options
 
 
 def test_every_report_command_names_real_options_and_files(capsys):

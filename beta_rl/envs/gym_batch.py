@@ -3,9 +3,8 @@
 TorchRL's ``GymWrapper`` around a gymnasium ``SyncVectorEnv`` is general (any space, any info
 key, autoreset modes) and pays for it on every step: it converts the info dict of every copy
 into a TensorDict, swaps the autoreset observation with the final one (``VecGymEnvTransform``),
-and converts float64 observations in a separate transform. Measured on InvertedDoublePendulum-v5
-with 16 copies, that came to about 3 ms of overhead per batched step against 1.5 ms of
-simulation. :class:`GymBatchEnv` does only what beta-rl's tasks need: Box observations, Box (or,
+and converts float64 observations in a separate transform: on the MuJoCo tasks that overhead is
+larger than the simulation itself (benchmarks/RESULTS.md). :class:`GymBatchEnv` does only what beta-rl's tasks need: Box observations, Box (or,
 to be refused with a clear error, Discrete) actions, float32 tensors, and per-copy resets through
 TorchRL's partial-reset protocol (``_reset`` mask), so the final observation of an episode is the
 one in ``("next", "observation")`` and a time-limit truncation can be bootstrapped.

@@ -171,8 +171,8 @@ class MapBank:
             draws.append(map_parameters(hi - lo, gen, self.terrain))
             rows.append(torch.arange(lo, hi, device=self.device))
         params = {k: torch.cat([d[k] for d in draws]) for k in draws[0]}
-        # One thread on CPU, whatever the caller set: a build is a few ms of work, and intra-op
-        # threads on cores that other processes keep busy made it several times slower.
+        # One thread on CPU, whatever the caller set: a build is small work, and intra-op
+        # threads on cores that other processes keep busy make it several times slower.
         on_cpu = torch.device(self.device).type == "cpu"
         with one_thread() if on_cpu else contextlib.nullcontext():
             maps = render_maps(params, self.terrain)
@@ -198,11 +198,11 @@ class OffRoadSim:
             ``.npy`` / ``.png`` path, :func:`~beta_rl.envs.terrain.load_map`).
         map_bank: with procedural maps, draw each episode's map from a bank of this many maps
             (generated from the seed) under one of the square's 8 rotations and reflections;
-            0 generates a fresh map at every reset. Generating a map costs about 0.1 ms, which
-            at B = 1024 with random actions (70 resets per step) would dominate the step. The
-            bank is kept padded and in all 8 orientations (``map_bank`` × 8 × 42² floats, 58 MB
-            at 1024), with each map's start-cell distribution, so a reset copies whole rows
-            instead of gathering cells (1.0 ms → 0.02 ms for 74 resets here). The bank is
+            0 generates a fresh map at every reset, whose cost at large B (tens of resets per
+            step with random actions) would dominate the step. The bank is kept padded and in
+            all 8 orientations (``map_bank`` × 8 × 42² floats, 58 MB at 1024), with each map's
+            start-cell distribution, so a reset copies whole rows instead of gathering cells.
+            The bank is
             a :class:`MapBank`, shared with every simulation of the same seed and parameters in
             the process and built lazily, so neither a new environment nor a seeded reset
             rebuilds it.

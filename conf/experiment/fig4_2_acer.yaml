@@ -20,11 +20,11 @@ experiment:
   eval_every:
     full: 20000
     quick: 800
-  # Fixed before the runs (issue 15): a run reaches its task at its first evaluation at or above
+  # Fixed before the runs: a run reaches its task at its first evaluation at or above
   # the threshold; `beta-rl-report` gives frames to it per run and the Beta / Gaussian ratio.
   # Rule: half of the better distribution's final return (mean of the last 3 evaluations; with
   # 3 seeds the IQM is the mean) in this project's earlier 3-seed ACER runs (replay ratio 4),
-  # README "ACER on the MuJoCo tasks": InvertedPendulum 1000.0 (both, 100k frames),
+  # docs/results-pages/fig4_2_acer.md, "Earlier runs": InvertedPendulum 1000.0 (both, 100k frames),
   # InvertedDoublePendulum 9359.7 (Beta, 200k), Humanoid 662.6 (Beta, 500k, last 3 evaluations).
   thresholds:
     inverted_pendulum: 500.0

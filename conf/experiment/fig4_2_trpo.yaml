@@ -22,11 +22,11 @@ experiment:
   eval_every:
     full: 50000
     quick: 1000
-  # Fixed before the runs (issue 15): a run reaches its task at its first evaluation at or above
+  # Fixed before the runs: a run reaches its task at its first evaluation at or above
   # the threshold; `beta-rl-report` gives frames to it per run and the Beta / Gaussian ratio.
   # Rule: half of the better distribution's final return (mean of the last 3 evaluations; with
-  # 3 seeds the IQM is the mean) in this project's earlier 3-seed TRPO runs, README "TRPO on the
-  # MuJoCo tasks": InvertedPendulum 1000.0 (both, 250k frames), InvertedDoublePendulum 9341.0
+  # 3 seeds the IQM is the mean) in this project's earlier 3-seed TRPO runs,
+  # docs/results-pages/fig4_2_trpo.md, "Earlier runs": InvertedPendulum 1000.0 (both, 250k frames), InvertedDoublePendulum 9341.0
   # (Beta, 1M), Humanoid 575.8 (Beta, 1M).
   thresholds:
     inverted_pendulum: 500.0

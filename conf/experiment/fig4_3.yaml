@@ -20,11 +20,11 @@ experiment:
   eval_every:
     full: 10000
     quick: 800
-  # Fixed before the runs (issue 15): a run reaches the task at its first evaluation at or above
+  # Fixed before the runs: a run reaches the task at its first evaluation at or above
   # the threshold; `beta-rl-report` gives frames to it per run and the Beta / Gaussian ratio.
   # Rule: half of the best final return (mean of the last 3 evaluations, 3 seeds) over both
-  # distributions and the three replay ratios in this project's earlier runs, README "ACER on the
-  # off-road ATV task" (50,000 frames): Gaussian at r = 4, 44.1 (an untrained policy scores ~2).
+  # distributions and the three replay ratios in this project's earlier runs,
+  # docs/results-pages/fig4_3.md, "Earlier runs" (50,000 frames): Gaussian at r = 4, 44.1 (an untrained policy scores ~2).
   # One value for every replay ratio: thresholds are per task.
   thresholds:
     atv: 22.05

@@ -71,6 +71,7 @@ def parse(path: Path, group: str) -> ConfFile:
     last_col = -1  # column of the last row's inline comment (for continuation lines)
     in_defaults = False
     seen_key = False
+    list_indent: int | None = None  # the indent of the key whose block list is being read
     for line in lines:
         stripped = line.strip()
         if not stripped:
@@ -98,6 +99,15 @@ def parse(path: Path, group: str) -> ConfFile:
             defaults.append((entry, comment or ""))
             last_col = col + len(item["indent"]) + 2 if comment else -1
             last = None
+            continue
+        indent_now = len(line) - len(line.lstrip())
+        if list_indent is not None and indent_now > list_indent:
+            continue  # an item of a block list, or its continuation
+        list_indent = None
+        if item and last is not None and not last.value and not last.leaf:
+            # A block list (`key:` then `- item` lines): the key is a leaf whose value is the list
+            last.leaf, last.value = True, "[...]"
+            list_indent = stack.pop()[0] if stack else 0
             continue
         key = _KEY.match(line)
         if not key:  # a list item or a continued value: part of the row above
