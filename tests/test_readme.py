@@ -38,7 +38,7 @@ def test_readme_commands_compose_and_validate():
     single = [
         args
         for args in commands
-        if args and not any(a.startswith(("-", "resume=", "hydra")) for a in args)
+        if not any(a.startswith(("-", "resume=", "hydra")) for a in args)  # [] is the default job
     ]
     assert len(single) >= 10
     for args in single:

@@ -97,6 +97,24 @@ def test_a_checkpoint_carrying_code_is_refused_and_runs_nothing(tmp_path, main):
     assert not marker.exists()
 
 
+def test_a_crafted_policy_given_to_the_rollouts_runs_nothing(tmp_path, capsys):
+    from beta_rl.report import main as report
+
+    marker = tmp_path / "pwned"
+    run = tmp_path / "shared_policy"
+    _evil_checkpoint(
+        (run / "checkpoints").mkdir(parents=True) or run / "checkpoints" / "last.pt", marker
+    )
+    with pytest.raises(SystemExit) as exit_:
+        report(["rollouts", str(tmp_path / "out.png"), str(run)])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and ": refused: " in err, err
+    assert not marker.exists() and not (tmp_path / "out.png").exists()
+    with pytest.raises(SystemExit):  # the earlier spelling of the command, the same path
+        report(["--rollouts", str(tmp_path / "out.png"), str(run)])
+    assert not marker.exists()
+
+
 def test_the_numbered_checkpoint_replaced_by_a_crafted_one_is_skipped_not_run(finished, main):
     marker = finished / "pwned"
     ckpts = finished / "checkpoints"

@@ -4,7 +4,7 @@
 # 1M frames, on the 9 tasks Tianshou's and CleanRL's benchmarks share; 9 tasks × 2 dists × 10
 # seeds (0–9). Start with 5 seeds (`seed=0,1,2,3,4`), then fill to 10 the groups whose
 # intervals leave the verdict undecided.
-#   beta-rl -m +experiment=mujoco_ppo [experiment.scale=quick] [seed=0,1,2,3,4]
+#   `beta-rl -m +experiment=mujoco_ppo [experiment.scale=quick] [seed=0,1,2,3,4]`
 defaults:
   - override /algo: ppo
   - override /env: hopper      # one job without a sweep: the first task
