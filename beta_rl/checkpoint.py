@@ -15,6 +15,7 @@ array; only numpy's array reconstruction is allowed for them, nothing callable.
 from __future__ import annotations
 
 import errno
+import io
 import os
 import pickle
 import random
@@ -109,7 +110,7 @@ _LEGACY_GLOBALS = {
 }
 
 
-def safe_load(path: str | Path, what: str = "resume") -> Any:
+def safe_load(path: str | Path | bytes, what: str = "resume") -> Any:
     """``torch.load(path, weights_only=True)`` onto the CPU, with one-line errors.
 
     A file that needs a global beyond tensors and plain containers (a pickled callable) is
@@ -119,8 +120,15 @@ def safe_load(path: str | Path, what: str = "resume") -> Any:
     Raises:
         ConfigError: ``{what}={path}: ...``, naming what is wrong and what is allowed.
     """
+    data = path
+
+    def source():  # a fresh reader for each pass over the file
+        return io.BytesIO(data) if isinstance(data, bytes) else data
+
+    if isinstance(path, bytes):
+        path = "<bytes>"  # for the messages
     try:
-        unsafe = set(torch.serialization.get_unsafe_globals_in_checkpoint(path))
+        unsafe = set(torch.serialization.get_unsafe_globals_in_checkpoint(source()))
     except Exception:  # not a zip file: truncated, or not a torch file (read below says which)
         unsafe = set()
     refused = sorted(unsafe - _LEGACY_GLOBALS)
@@ -136,7 +144,7 @@ def safe_load(path: str | Path, what: str = "resume") -> Any:
             torch.serialization.safe_globals(_numpy_array_globals() if unsafe else []),
         ):
             warnings.simplefilter("ignore")  # "Detected pickle protocol 4" on a plain pickle
-            return torch.load(path, map_location="cpu", weights_only=True)
+            return torch.load(source(), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:  # not a torch zip: a plain pickle, or no pickle
         found = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
         if found is None:  # the restricted unpickler stopped at the first thing it does not know

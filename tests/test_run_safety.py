@@ -365,3 +365,32 @@ def test_two_commands_started_together_one_trains_the_other_exits_2(tmp_path):
     assert len(lines) == 1 and "in use by pid" in lines[0], err
     series = _strictly_increasing(run)
     assert [f for f, _ in series["train/frames"]] == list(range(4, 2001, 4))
+
+
+def test_acer_learner_states_of_the_earlier_format_load_and_crafted_ones_are_refused(tmp_path):
+    import io
+    import random
+
+    import numpy as np
+
+    from beta_rl.checkpoint import rng_state, set_rng_state
+    from beta_rl.trainers.acer import from_bytes, to_bytes
+
+    earlier = io.BytesIO()  # a learner's state as checkpoints held it: numpy's legacy tuple
+    rng = {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+    torch.save({"rng": rng, "updates": 3}, earlier)
+    loaded = from_bytes(earlier.getvalue())
+    draws = np.random.rand(3)
+    set_rng_state(loaded["rng"])
+    assert loaded["updates"] == 3 and np.array_equal(np.random.rand(3), draws)
+    now = from_bytes(to_bytes({"rng": rng_state()}))
+    assert torch.serialization.get_unsafe_globals_in_checkpoint(io.BytesIO(to_bytes(now))) == []
+    marker = tmp_path / "pwned"
+    evil = _evil_checkpoint(tmp_path / "evil.pt", marker).read_bytes()
+    with pytest.raises(ConfigError, match="refused"):
+        from_bytes(evil)
+    assert not marker.exists()

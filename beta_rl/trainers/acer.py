@@ -21,7 +21,6 @@ import io
 import math
 import os
 import queue
-import random
 import signal
 import sys
 import time
@@ -31,7 +30,6 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, ClassVar
 
-import numpy as np
 import torch
 import torch.multiprocessing as mp
 from omegaconf import DictConfig
@@ -41,6 +39,7 @@ from torch.func import functional_call, grad
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 
+from beta_rl.checkpoint import rng_state, safe_load, set_rng_state
 from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.models import RunningNorm
@@ -288,38 +287,6 @@ def share_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
                     value.share_memory_()
 
 
-def rng_tensors() -> dict[str, Any]:
-    """torch's, numpy's and Python's global RNG states as tensors and numbers (a learner's
-    state, loadable with ``torch.load(..., weights_only=True)``)."""
-    kind, key, pos, has_gauss, gauss = np.random.get_state()
-    version, internal, gauss_next = random.getstate()
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": {
-            "kind": kind,
-            "key": torch.from_numpy(key.astype(np.int64)),
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "gauss": float(gauss),
-        },
-        "python": {
-            "version": version,
-            "internal": torch.tensor(internal, dtype=torch.int64),
-            "gauss_next": gauss_next,
-        },
-    }
-
-
-def set_rng_tensors(state: dict[str, Any]) -> None:
-    """Restore what :func:`rng_tensors` saved."""
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    key = n["key"].numpy().astype(np.uint32)
-    np.random.set_state((n["kind"], key, n["pos"], n["has_gauss"], n["gauss"]))
-    p = state["python"]
-    random.setstate((p["version"], tuple(p["internal"].tolist()), p["gauss_next"]))
-
-
 def to_bytes(value: Any) -> bytes:
     """``torch.save`` into bytes (tensors, plain containers and numbers only)."""
     buf = io.BytesIO()
@@ -328,8 +295,10 @@ def to_bytes(value: Any) -> bytes:
 
 
 def from_bytes(data: bytes) -> Any:
-    """What :func:`to_bytes` wrote, loaded with ``weights_only=True``."""
-    return torch.load(io.BytesIO(data), weights_only=True)
+    """What :func:`to_bytes` wrote, loaded with ``weights_only=True``
+    (:func:`~beta_rl.checkpoint.safe_load`: a learner state of an earlier checkpoint, with numpy's
+    legacy RNG array, loads too; anything carrying code is refused)."""
+    return safe_load(data, "resume (a learner's state)")
 
 
 class ACER(Algorithm):
@@ -523,7 +492,7 @@ class ACER(Algorithm):
                 saved = from_bytes(state)
                 if saved["replay"] is not None:
                     self.buffer.load_state_dict(saved["replay"])
-                set_rng_tensors(saved["rng"])
+                set_rng_state(saved["rng"])
                 self.updates, batches = saved["updates"], saved["batches"]
             collector = common.make_collector(
                 self.cfg.env,
@@ -553,7 +522,7 @@ class ACER(Algorithm):
                 if command == "state":
                     saved = {
                         "replay": self.replay_state(),
-                        "rng": rng_tensors(),
+                        "rng": rng_state(),
                         "updates": self.updates,
                         "batches": batches,
                     }
