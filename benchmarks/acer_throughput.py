@@ -288,6 +288,8 @@ def run_cli(root: Path, env: str, dist: str, frames: int, ratio: float, learners
             [
                 sys.executable,
                 str(root / "cli.py"),
+                # the checkout's own conf/ (an editable install's `conf` would win otherwise)
+                f"--config-path={root / 'conf'}",
                 "algo=acer",
                 f"env={env}",
                 f"dist={dist}",
