@@ -152,14 +152,22 @@ def worker(argv: list[str]) -> None:
     import torch
 
     torch.set_num_threads(1)
-    from beta_rl.envs import make_env
-    from beta_rl.trainers.acer import build, make_loss
-
     cfg = compose_config(root, "algo=acer", f"env={task}", f"dist={dist}", f"replay_ratio={ratio}")
-    env = make_env(cfg.env, num_envs=int(cfg.algo.envs_per_worker), seed=seed)
-    torch.manual_seed(seed)
-    actor, value, advantage, _ = build(cfg, env.observation_spec, env.action_spec_unbatched)
-    loss = make_loss(cfg, actor, value, advantage)
+    if path == "baseline":  # the earlier commit's factories, which take the config
+        from beta_rl.envs import make_env
+        from beta_rl.trainers.acer import build, make_loss
+
+        env = make_env(cfg.env, num_envs=int(cfg.algo.envs_per_worker), seed=seed)
+        torch.manual_seed(seed)
+        actor, value, advantage, _ = build(cfg, env.observation_spec, env.action_spec_unbatched)
+        loss = make_loss(cfg, actor, value, advantage)
+    else:  # this checkout's: the config through the factory layer
+        from beta_rl import build as factory
+
+        env = factory.env_factory(cfg)(seed=seed)
+        torch.manual_seed(seed)
+        acer = factory.algorithm(cfg)
+        actor, loss = acer.actor, acer.loss
     if path == "baseline":
         update = baseline_update(cfg, loss)
     else:

@@ -122,12 +122,13 @@ def step_rates(env: str, dist: str, rounds: int, steps: int = 320) -> None:
     sys.path.insert(0, str(ROOT))
     from hydra import compose, initialize_config_module
 
-    from beta_rl.trainers.ppo import PPO, MinibatchStep
+    from beta_rl import build
+    from beta_rl.trainers.ppo import MinibatchStep
 
     torch.set_num_threads(1)
     with initialize_config_module("beta_rl.conf", version_base=None):
         cfg = compose("config", [f"env={env}", "algo=ppo", f"dist={dist}", "logger=none"])
-    algo = PPO(cfg, torch.device("cpu"))
+    algo = build.algorithm(cfg)
     collector = algo.make_collector(algo.frames_per_batch, 0)
     batch = next(iter(collector))
     collector.shutdown()

@@ -4,8 +4,8 @@ Chou, Maturana & Scherer, "Improving Stochastic Policy Gradients in Continuous C
 Reinforcement Learning using the Beta Distribution" (ICML 2017); Chou, "The Beta Policy for
 Continuous Control Reinforcement Learning" (CMU thesis, 2017).
 
-Importing the package imports only the standard library: ``ScaledBeta`` and ``BoundedNormal``
-load :mod:`beta_rl.distributions` (torch) on first use; ``beta_rl/OffRoad-v0`` is registered
+Importing the package imports only the standard library: ``ScaledBeta``, ``PPO``, ``make_env``
+and the rest load their modules (torch, TorchRL, gymnasium) on first use; ``beta_rl/OffRoad-v0`` is registered
 with gymnasium, and the ``${loguniform:...}`` resolver with OmegaConf, when those are imported
 (at once if they already are), and the task's code is loaded when ``gymnasium.make`` builds it.
 """
@@ -21,14 +21,37 @@ from typing import Any
 
 from beta_rl.errors import ConfigError
 
-__all__ = ["BoundedNormal", "ConfigError", "ScaledBeta", "__version__"]
+__all__ = [
+    "ACER",
+    "PPO",
+    "TRPO",
+    "ActorCritic",
+    "BoundedNormal",
+    "ConfigError",
+    "EnvFactory",
+    "ScaledBeta",
+    "__version__",
+    "make_actor",
+    "make_env",
+]
 __version__ = "0.1.0"
 
-_LAZY = {"BoundedNormal": "beta_rl.distributions", "ScaledBeta": "beta_rl.distributions"}
+_LAZY = {
+    "ACER": "beta_rl.trainers.acer",
+    "ActorCritic": "beta_rl.trainers.actor_critic",
+    "BoundedNormal": "beta_rl.distributions",
+    "EnvFactory": "beta_rl.envs",
+    "PPO": "beta_rl.trainers.ppo",
+    "ScaledBeta": "beta_rl.distributions",
+    "TRPO": "beta_rl.trainers.trpo",
+    "make_actor": "beta_rl.policies",
+    "make_env": "beta_rl.envs",
+}
 
 
 def __getattr__(name: str) -> Any:
-    """``beta_rl.ScaledBeta`` and ``beta_rl.BoundedNormal``, imported on first access (PEP 562)."""
+    """The public objects (:data:`__all__`), each imported on first access (PEP 562): importing
+    the package stays free of torch, gymnasium and the rest."""
     if name in _LAZY:
         value = getattr(importlib.import_module(_LAZY[name]), name)
         globals()[name] = value

@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
 
 from beta_rl.errors import ConfigError, DiskFull
 
@@ -40,6 +39,7 @@ __all__ = [
     "rng_state",
     "save_checkpoint",
     "save_training",
+    "training_state",
     "set_rng_state",
 ]
 
@@ -244,33 +244,35 @@ def set_rng_state(state: dict[str, Any]) -> None:
     random.setstate((version, tuple(internal), gauss))
 
 
-def save_training(
-    path: str | Path,
-    cfg: DictConfig,
+def training_state(
+    config: dict[str, Any],
     loss: torch.nn.Module,
     optimizers: dict[str, torch.optim.Optimizer],
     counters: dict[str, int],
-    keep: int = 1,
     extra: dict[str, Any] | None = None,
-) -> Path:
-    """A trainer's checkpoint: the resolved config, the loss module's state, each optimizer's
-    state under its name, the RNG states, the counters (frames, iteration, ...) and ``extra``
-    entries (the logger's state, ACER's replay buffer).
-
-    Written atomically as ``frames_<N>.pt`` beside ``path`` (``.../last.pt``), which is then
-    pointed at it (a hard link swapped in by rename, where the file system allows, else a second
-    atomic write); only the newest ``keep`` numbered files are kept."""
-    state: dict[str, Any] = {
-        "config": OmegaConf.to_container(cfg, resolve=True),
+) -> dict[str, Any]:
+    """What a trainer's checkpoint holds: its settings (``config``, plain containers), the loss
+    module's state, each optimizer's state under its name, the RNG states, the counters (frames,
+    iteration, ...) and ``extra`` entries (the logger's state, ACER's replay buffer)."""
+    return {
+        "config": config,
         "loss": loss.state_dict(),
         **{name: optim.state_dict() for name, optim in optimizers.items()},
         "rng": rng_state(),
         **counters,
         **(extra or {}),
     }
+
+
+def save_training(path: str | Path, state: dict[str, Any], keep: int = 1) -> Path:
+    """Write a :func:`training_state` as a run's checkpoint.
+
+    Written atomically as ``frames_<N>.pt`` beside ``path`` (``.../last.pt``), which is then
+    pointed at it (a hard link swapped in by rename, where the file system allows, else a second
+    atomic write); only the newest ``keep`` numbered files are kept."""
     path = Path(path)
     numbered = save_checkpoint(
-        path.with_name(f"frames_{int(counters.get('frames', 0)):010d}.pt"), state
+        path.with_name(f"frames_{int(state.get('frames', 0)):010d}.pt"), state
     )
     tmp = path.with_name(path.name + ".link")
     try:
@@ -326,14 +328,14 @@ RESUMABLE_CHANGES = (
 _SPEED_SETTINGS = ("threads",)
 
 
-def check_resumable(state: dict[str, Any], cfg: DictConfig) -> None:
-    """A checkpoint continues only the run that wrote it: every config value outside
-    :data:`RESUMABLE_CHANGES` must be the same, or a one-line ``ConfigError`` names the first
-    that differs. Checked before anything in the run directory is touched."""
+def check_resumable(state: dict[str, Any], now: dict[str, Any]) -> None:
+    """A checkpoint continues only the run that wrote it: every value of the run's config
+    (``now``, plain containers) outside :data:`RESUMABLE_CHANGES` must be the same, or a one-line
+    ``ConfigError`` names the first that differs. Checked before anything in the run directory
+    is touched."""
     saved = state.get("config")
     if not isinstance(saved, dict):
         raise ConfigError(f"resume={state.get('path')}: the checkpoint holds no config")
-    now = OmegaConf.to_container(cfg, resolve=True)
     differences = sorted(  # another algorithm, task or distribution is named first
         _differences(saved, now),  # type: ignore[arg-type]
         key=lambda d: d[0] not in ("algo.name", "env.name", "dist.name"),

@@ -27,11 +27,10 @@ import netrc
 import os
 import socket
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import TensorboardLogger
 
 from beta_rl.errors import ConfigError, DiskFull
@@ -46,13 +45,19 @@ LAST_EVALS = 3  # the final return: the mean of the last this many evaluations
 
 
 class RunLogger:
-    """Fan scalars out to the configured TorchRL logger and to the run's ``metrics.csv``.
+    """Fan scalars out to a TorchRL logger and to the run's ``metrics.csv``.
 
     Args:
-        cfg: the ``logger`` config group (``backend``, ``project``, ``mode``, ``group``, ``tags``).
-        run_dir: the run directory (Hydra's output directory).
-        exp_name: the run's name in the logger.
-        config: the whole run config, logged as hyper-parameters.
+        run_dir: the run directory (the CLI: Hydra's output directory).
+        backend: ``wandb`` (offline by default), ``csv``, ``tensorboard`` or ``none``
+            (``metrics.csv`` only).
+        name: the run's name in the logger.
+        hparams: the run's settings (plain containers), logged as hyper-parameters; its
+            ``algo``, ``dist`` and ``env`` names (and ACER's ``replay_ratio``) become tags.
+        tags: more dashboard tags.
+        mode: wandb's ``offline``, ``online`` or ``disabled``.
+        project: the wandb project.
+        group: the wandb group (e.g. a sweep's name).
         resume_frames: a run resumed in its own directory from a checkpoint at this frame count:
             rows ``metrics.csv`` holds beyond it (logged after that checkpoint, before the run
             was stopped) are dropped, since the resumed run logs those iterations again.
@@ -62,14 +67,19 @@ class RunLogger:
 
     def __init__(
         self,
-        cfg: DictConfig,
-        run_dir: Path,
-        exp_name: str,
-        config: DictConfig | None = None,
+        run_dir: str | Path,
+        backend: str = "csv",
+        *,
+        name: str = "run",
+        hparams: Mapping[str, Any] | None = None,
+        tags: Sequence[str] = (),
+        mode: str = "offline",
+        project: str = "beta-rl",
+        group: str | None = None,
         resume_frames: int | None = None,
         resume_state: Mapping[str, Any] | None = None,
     ) -> None:
-        check_logger(cfg)  # before anything in run_dir is touched
+        check_logger(backend, mode)  # before anything in run_dir is touched
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._start = time.time()
@@ -83,12 +93,21 @@ class RunLogger:
         if new:
             self._csv.writerow(["frames", "metric", "value", "wall_time"])
             self._file.flush()
-        self.backend = cfg.backend
+        self.backend = backend
         saved = None
         if resume_state and resume_state.get("backend") == self.backend:
             saved = resume_state.get("torchrl")
         self.logger = _make_torchrl_logger(
-            cfg, self.run_dir, exp_name, config, resume_frames, saved
+            backend,
+            self.run_dir,
+            name,
+            dict(hparams or {}),
+            run_tags(hparams, tags),
+            mode,
+            project,
+            group,
+            resume_frames,
+            saved,
         )
         if saved is not None:
             self.logger.load_state_dict(saved)
@@ -130,14 +149,17 @@ class RunLogger:
 
 
 def _make_torchrl_logger(
-    cfg: DictConfig,
+    backend: str,
     run_dir: Path,
     exp_name: str,
-    config: DictConfig | None,
+    hparams: dict[str, Any],
+    tags: list[str],
+    mode: str,
+    project: str,
+    group: str | None,
     resume_frames: int | None = None,
     saved: Mapping[str, Any] | None = None,
 ):
-    backend = cfg.backend
     if backend == "none":
         return None
     if backend == "csv":
@@ -149,23 +171,19 @@ def _make_torchrl_logger(
         return CSVLogger(exp_name, log_dir=str(run_dir / "csv"))
     if backend == "tensorboard":
         return _TensorboardLogger(exp_name, str(run_dir / "tensorboard"), resume_frames)
-    mode = cfg.get("mode", "offline")
     # Offline must never touch the network or ask for an account.
     os.environ["WANDB_MODE"] = mode
     os.environ.setdefault("WANDB_SILENT", "true")
     from torchrl.record.loggers import WandbLogger
 
-    hparams: dict[str, Any] = (
-        OmegaConf.to_container(config, resolve=True) if config is not None else {}  # type: ignore[assignment]
-    )
     return WandbLogger(
         exp_name,
         offline=mode != "online",
         save_dir=str(run_dir),
-        project=cfg.project,
+        project=project,
         mode=mode,
-        group=cfg.get("group"),
-        tags=run_tags(config, cfg.get("tags")),
+        group=group,
+        tags=tags,
         config=hparams,
         log_env_packages=False,
         # A resumed run logs to the run its checkpoint was written by (resume="allow").
@@ -189,11 +207,10 @@ class _TensorboardLogger(TensorboardLogger):
         return SummaryWriter(log_dir=log_dir, purge_step=self._purge_step)
 
 
-def check_logger(cfg: DictConfig) -> None:
+def check_logger(backend: str, mode: str = "offline") -> None:
     """What a logger setting needs, checked at once with a one-line ``ConfigError``: a known
-    backend and wandb mode, the tensorboard package, and for ``logger.mode=online`` an API key
-    and a server that answers."""
-    backend = cfg.backend
+    backend and wandb mode, the tensorboard package, and for ``mode="online"`` an API key and a
+    server that answers."""
     if backend not in LOGGERS:
         raise ConfigError(f"logger.backend={backend}; allowed: {', '.join(LOGGERS)}")
     if backend == "tensorboard":
@@ -210,7 +227,6 @@ def check_logger(cfg: DictConfig) -> None:
                 "logger=wandb: the wandb package is not installed (pip install 'beta-rl[wandb]'); "
                 "allowed here: csv, tensorboard, none"
             )
-        mode = cfg.get("mode", "offline")
         if mode not in WANDB_MODES:
             raise ConfigError(f"logger.mode={mode}; allowed: {', '.join(WANDB_MODES)}")
         if mode == "online":
@@ -243,17 +259,17 @@ def _check_wandb_online(timeout: float = 5.0) -> None:
         ) from None
 
 
-def run_tags(config: DictConfig | None, extra=None) -> list[str]:
+def run_tags(config: Mapping[str, Any] | None, extra=None) -> list[str]:
     """The dashboard tags of a run: ``algo=``, ``dist=``, ``env=`` (and ``replay_ratio=`` for
-    ACER) from its config, then the user's ``logger.tags``."""
+    ACER) from its settings (plain containers), then ``extra``."""
     tags: list[str] = []
-    if config is not None:
-        for key in ("algo", "dist", "env"):
-            name = OmegaConf.select(config, f"{key}.name")
-            if name is not None:
-                tags.append(f"{key}={name}")
-        if OmegaConf.select(config, "algo.name") == "acer":
-            tags.append(f"replay_ratio={config.replay_ratio}")
+    config = config or {}
+    for key in ("algo", "dist", "env"):
+        name = (config.get(key) or {}).get("name")
+        if name is not None:
+            tags.append(f"{key}={name}")
+    if (config.get("algo") or {}).get("name") == "acer":
+        tags.append(f"replay_ratio={config.get('replay_ratio')}")
     return tags + [str(t) for t in (extra or [])]
 
 

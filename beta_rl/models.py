@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
-from omegaconf import DictConfig
 from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import MLP
@@ -16,6 +16,7 @@ __all__ = [
     "ActionValueMLP",
     "Chain",
     "ConvEncoder",
+    "MODEL_OPTIONS",
     "Networks",
     "ObservationEncoder",
     "RBFFeatures",
@@ -270,25 +271,45 @@ class Chain(nn.Sequential):
 MODELS = ("mlp", "conv")
 
 
+#: The options of each model (``model_options``), as ``ConvEncoder`` takes them.
+MODEL_OPTIONS = {"mlp": (), "conv": ("channels", "kernels", "strides", "features")}
+
+
 class Networks:
-    """Builds the networks of a task's observation layout and a ``model`` config.
+    """Builds the networks of a task's observation layout.
 
     The observation is the vector entry ``observation`` (normalized by one :class:`RunningNorm`
     that every network shares, updated by the trainer) and at most one image entry ``[C, H, W]``
-    (the ATV's ``local_map``). ``model=mlp`` flattens the image beside the vector; ``model=conv``
-    encodes it with a :class:`ConvEncoder`, one per network (a TRPO step must move the policy's
-    parameters only). The tanh MLP of the algorithm (``hidden``) follows.
+    (the ATV's ``local_map``). ``model="mlp"`` flattens the image beside the vector;
+    ``model="conv"`` encodes it with a :class:`ConvEncoder`, one per network (a TRPO step must
+    move the policy's parameters only). The tanh MLP of the algorithm (``hidden``) follows.
 
     Args:
-        model_cfg: the ``model`` config group.
         observation_spec: the environment's (batched) observation spec.
+        model: ``"mlp"`` or ``"conv"``.
+        options: ``model="conv"``'s :class:`ConvEncoder` arguments (``channels``, ``kernels``,
+            ``strides``, ``features``); ``"mlp"`` has none.
         batch_dims: how many leading batch dimensions the spec has.
     """
 
-    def __init__(self, model_cfg: DictConfig, observation_spec: TensorSpec, batch_dims: int = 1):
-        self.model = model_cfg
-        if model_cfg.name not in MODELS:
-            raise ConfigError(f"model={model_cfg.name}; allowed: {', '.join(MODELS)}")
+    def __init__(
+        self,
+        observation_spec: TensorSpec,
+        model: str = "mlp",
+        options: Mapping[str, Any] | None = None,
+        batch_dims: int = 1,
+    ):
+        if model not in MODELS:
+            raise ConfigError(f"model={model}; allowed: {', '.join(MODELS)}")
+        self.options = dict(options or {})
+        for key, value in self.options.items():
+            if key not in MODEL_OPTIONS[model]:
+                allowed = ", ".join(f"model.{o}" for o in MODEL_OPTIONS[model]) or "none"
+                raise ConfigError(
+                    f"model.{key}={value}: model={model} has no option {key}; "
+                    f"allowed options: {allowed}"
+                )
+        self.model = model
         shapes = {k: tuple(observation_spec[k].shape[batch_dims:]) for k in observation_spec.keys()}  # noqa: SIM118
         if "observation" not in shapes or len(shapes["observation"]) != 1:
             raise ConfigError(
@@ -302,7 +323,7 @@ class Networks:
             )
         self.obs_dim = shapes["observation"][0]
         self.image_key, self.image_shape = next(iter(images.items()), (None, None))
-        if model_cfg.name == "conv" and self.image_key is None:
+        if model == "conv" and self.image_key is None:
             raise ConfigError("model=conv needs an image observation (env=atv); allowed: model=mlp")
         self.in_keys = ["observation"] + ([self.image_key] if self.image_key else [])
         self.norm = RunningNorm(self.obs_dim)
@@ -311,11 +332,8 @@ class Networks:
         """A new encoder of the observation inputs (sharing the norm) and its output width."""
         if self.image_key is None:
             return self.norm, self.obs_dim
-        m = self.model
-        if m.name == "conv":
-            image: nn.Module = ConvEncoder(
-                self.image_shape, m.channels, m.kernels, m.strides, int(m.features)
-            )
+        if self.model == "conv":
+            image: nn.Module = ConvEncoder(self.image_shape, **self.options)
             width = image.out_features
         else:
             image = nn.Flatten(-3)

@@ -10,7 +10,7 @@ data.
 Each ``dist`` option is one :class:`PolicyFamily` in :data:`FAMILIES`, keyed by ``dist.name``: its
 head, its distribution class, the TensorDict keys of its parameters, the statistics it logs, the
 options it reads and their checks. :func:`make_actor`, :func:`param_keys`, :func:`head_size`,
-:func:`validate_dist` and :func:`~beta_rl.trainers.common.policy_metrics` read the family and do
+:func:`check_dist` and :func:`~beta_rl.trainers.common.policy_metrics` read the family and do
 not branch on its name, so a new distribution is one entry here (or :func:`register_family` from
 user code) and one ``conf/dist/<name>.yaml``.
 
@@ -37,7 +37,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModule
 from torch import nn
@@ -45,10 +44,10 @@ from torch.nn import functional as F
 from torchrl.data import Bounded, TensorSpec
 from torchrl.modules import ProbabilisticActor, TanhNormal, TruncatedNormal
 
+from beta_rl import checks
 from beta_rl.distributions import CLIP_MODES, BetaMixture, BoundedNormal, ScaledBeta
 from beta_rl.errors import ConfigError
 from beta_rl.models import Chain
-from beta_rl.trainers.checks import get, integer, number
 
 __all__ = [
     "ALL_DISTS",
@@ -60,7 +59,6 @@ __all__ = [
     "BetaHead",
     "BetaMixtureHead",
     "GaussianHead",
-    "Option",
     "PolicyFamily",
     "action_bounds",
     "head_size",
@@ -70,7 +68,7 @@ __all__ = [
     "policy_family",
     "register_family",
     "two_vectors",
-    "validate_dist",
+    "check_dist",
 ]
 
 #: K of ``dist=beta_mixture`` when a config does not say (``conf/dist/beta_mixture.yaml``).
@@ -204,89 +202,47 @@ def sigma_offset(sigma: str, sigma_init: float | None, half_range: torch.Tensor)
 
 def _components(value: Any) -> int:
     """``dist.components`` as a positive int, or a one-line ``ConfigError``."""
-    ok = isinstance(value, int) and not isinstance(value, bool)
-    if isinstance(value, float) and value.is_integer():
-        ok, value = True, int(value)
-    if not ok or value < 1:
-        raise ConfigError(f"dist.components={value}: must be an integer >= 1")
-    return value
+    return checks.integer(1)("dist.components", value)
 
 
-# --- Options: what a ``dist`` config group may set beside ``name`` ------------------------------
+# --- Options: what a ``dist`` may set beside its name -------------------------------------------
 
 
-def _choice(key: str, allowed: tuple[str, ...]) -> Callable[[Any], Any]:
-    """The check that ``dist.<key>`` is one of ``allowed``."""
-
-    def check(value: Any) -> Any:
-        if value not in allowed:
-            raise ConfigError(f"dist.{key}={value}; allowed: {', '.join(allowed)}")
-        return value
-
-    return check
-
-
-def _config_choice(key: str, allowed: tuple[str, ...]) -> Callable[[DictConfig], None]:
-    """The run config's check of ``dist.<key>``: one of ``allowed``, or unset/null."""
-    check = _choice(key, allowed)
-
-    def config(cfg: DictConfig) -> None:
-        if cfg.dist.get(key) is not None:
-            check(cfg.dist[key])
-
-    return config
-
-
-def _config_sigma_init(cfg: DictConfig) -> None:
+def _sigma_init(value: Any, options: Mapping[str, Any]) -> Any:
     """σ/h at a zero network output: > 0, and < 1 with ``sigma=tanh`` (its σ is at most h). The
     bound that depends on the action range (tanh's σ ≥ 1e-4) is :func:`sigma_offset`'s."""
-    sigma_init = cfg.dist.get("sigma_init")
-    if sigma_init is not None:
-        high = 1.0 if cfg.dist.get("sigma") == "tanh" else float("inf")
-        number(cfg, "dist.sigma_init", 0.0, high)
-        if sigma_init == high:
-            raise ConfigError(f"dist.sigma_init={sigma_init}: must be < 1 (σ/h) with sigma=tanh")
-
-
-def _config_components(cfg: DictConfig) -> None:
-    integer(cfg, "dist.components", 1)
-
-
-def _unchecked(value: Any) -> Any:
+    if value is None:
+        return None
+    high = 1.0 if options.get("sigma") == "tanh" else float("inf")
+    checks.number(0.0, high)("dist.sigma_init", value)
+    if value == high:
+        raise ConfigError(f"dist.sigma_init={value}: must be < 1 (σ/h) with sigma=tanh")
     return value
 
 
-@dataclass(frozen=True)
-class Option:
-    """An option of the ``dist`` config group (a keyword of :func:`make_actor`).
-
-    Attributes:
-        value: :func:`make_actor`'s check: the value to use, or a one-line ``ConfigError``.
-        config: the run config's check (:func:`validate_dist`): a one-line ``ConfigError``
-            naming the key, its value and what is allowed.
-    """
-
-    value: Callable[[Any], Any]
-    config: Callable[[DictConfig], None]
+def _choice(key: str, allowed: tuple[str, ...]) -> Callable[[Any, Mapping[str, Any]], Any]:
+    check = checks.choice(*allowed)
+    return lambda value, options: check(f"dist.{key}", value)
 
 
-#: The options a family may read (:attr:`PolicyFamily.options`), by name.
-OPTIONS: dict[str, Option] = {
+#: The options a family may read (:attr:`PolicyFamily.options`), by name: each one's check,
+#: ``(value, all options) -> value`` or a one-line ``ConfigError`` naming ``dist.<option>``.
+OPTIONS: dict[str, Callable[[Any, Mapping[str, Any]], Any]] = {
     # §3.2's approach for a clipped Gaussian: "env" (1) or "action" (2).
-    "clip": Option(_choice("clip", CLIP_MODES), _config_choice("clip", CLIP_MODES)),
+    "clip": _choice("clip", CLIP_MODES),
     # σ² = h²·softplus (§4) or σ by tanh in [1e-4, h] (§4.2).
-    "sigma": Option(_choice("sigma", SIGMA_MODES), _config_choice("sigma", SIGMA_MODES)),
+    "sigma": _choice("sigma", SIGMA_MODES),
     # σ/h at a zero network output; the head checks it against the action range (sigma_offset).
-    "sigma_init": Option(_unchecked, _config_sigma_init),
+    "sigma_init": _sigma_init,
     # K of a mixture.
-    "components": Option(_components, _config_components),
+    "components": lambda value, options: _components(value),
 }
 
 
 # --- Policy families: one per ``dist`` option --------------------------------------------------
 
 
-def two_vectors(dist_cfg: Mapping[str, Any], action_dim: int) -> int:
+def two_vectors(options: Mapping[str, Any], action_dim: int) -> int:
     """``2·d`` network outputs: two ``d``-dimensional parameter vectors (§4)."""
     return 2 * action_dim
 
@@ -317,7 +273,7 @@ class PolicyFamily:
             (:func:`~beta_rl.trainers.common.policy_metrics`), in logging order.
         options: the :data:`OPTIONS` this family reads; a config setting any other is an error.
         passed: those of :attr:`options` the distribution takes as keywords too.
-        outputs: ``(dist_cfg, d) -> int``, the number of network outputs the head reads.
+        outputs: ``(options, d) -> int``, the number of network outputs the head reads.
     """
 
     name: str
@@ -334,21 +290,21 @@ class PolicyFamily:
         """The TensorDict keys of the parameter tensors, in the head's output order."""
         return tuple(self.arguments.values())
 
-    def validate(self, cfg: DictConfig) -> None:
-        """Check the run config's ``dist`` group against this family's options.
+    def check_options(self, options: Mapping[str, Any]) -> dict[str, Any]:
+        """The options given for this family (``None``: the default), checked.
 
         Raises:
             ConfigError: for an option this family does not read, or a bad value of one it does.
         """
-        for key in cfg.dist:
-            if key != "name" and key not in self.options:
+        for key, value in options.items():
+            if key not in self.options:
                 allowed = ", ".join(f"dist.{o}" for o in self.options) or "none"
                 raise ConfigError(
-                    f"dist.{key}={cfg.dist.get(key)}: dist={self.name} has no option {key}; "
+                    f"dist.{key}={value}: dist={self.name} has no option {key}; "
                     f"allowed options: {allowed}"
                 )
-        for key in self.options:
-            OPTIONS[key].config(cfg)
+        given = {k: v for k, v in options.items() if v is not None}
+        return {key: OPTIONS[key](value, given) for key, value in given.items()}
 
 
 def _beta_head(low: torch.Tensor, high: torch.Tensor, options: Mapping[str, Any]) -> nn.Module:
@@ -375,9 +331,9 @@ def _pre_tanh_gaussian_head(
     )
 
 
-def _mixture_outputs(dist_cfg: Mapping[str, Any], action_dim: int) -> int:
+def _mixture_outputs(options: Mapping[str, Any], action_dim: int) -> int:
     """``K·(1 + 2·d)``: K logits, then K·d α and K·d β pre-activations."""
-    return _components(dist_cfg.get("components", DEFAULT_COMPONENTS)) * (1 + 2 * action_dim)
+    return _components(options.get("components", DEFAULT_COMPONENTS)) * (1 + 2 * action_dim)
 
 
 def _max_weight(batch: TensorDictBase) -> torch.Tensor:
@@ -471,13 +427,14 @@ def policy_family(dist: str, key: str = "dist") -> PolicyFamily:
     return family
 
 
-def validate_dist(cfg: DictConfig) -> None:
-    """The run config's ``dist`` group: a known family and the values of the options it reads.
+def check_dist(dist: str, options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """A known family and the options it reads, checked (``None`` values dropped: defaults).
 
     Raises:
-        ConfigError: one line naming the bad key, its value and what is allowed.
+        ConfigError: one line naming the bad value (``dist=...`` or ``dist.<option>=...``) and
+            what is allowed.
     """
-    policy_family(get(cfg, "dist.name"), "dist.name").validate(cfg)
+    return policy_family(dist).check_options(dict(options or {}))
 
 
 def param_keys(dist: str) -> tuple[str, ...]:
@@ -485,20 +442,15 @@ def param_keys(dist: str) -> tuple[str, ...]:
     return policy_family(dist).keys
 
 
-def head_size(dist_cfg: Mapping[str, Any], action_dim: int) -> int:
-    """The number of network outputs the head of a ``dist`` config reads: ``2·d``, or
-    ``K·(1 + 2·d)`` for ``beta_mixture`` (K logits, then K·d α and K·d β pre-activations).
-
-    Args:
-        dist_cfg: a ``dist`` config group (``name``, and ``components`` for a mixture), or any
-            mapping with those keys.
-        action_dim: d.
+def head_size(dist: str, action_dim: int, options: Mapping[str, Any] | None = None) -> int:
+    """The number of network outputs the head of ``dist`` reads: ``2·d``, or ``K·(1 + 2·d)`` for
+    ``beta_mixture`` (K logits, then K·d α and K·d β pre-activations; K = ``components``).
 
     Raises:
         ConfigError: for an unknown family, or a mixture whose ``components`` is not a positive
             integer.
     """
-    return policy_family(dist_cfg["name"]).outputs(dist_cfg, action_dim)
+    return policy_family(dist).outputs(dict(options or {}), action_dim)
 
 
 def action_bounds(action_spec: TensorSpec, dist: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -556,7 +508,7 @@ def make_actor(
     """
     family = policy_family(dist)
     given = {"clip": clip, "sigma": sigma, "sigma_init": sigma_init, "components": components}
-    options = {key: OPTIONS[key].value(given[key]) for key in family.options}
+    options = {key: OPTIONS[key](given[key], given) for key in family.options}
     low, high = action_bounds(action_spec, dist)
     module = TensorDictModule(
         Chain(network, family.head(low, high, options)),

@@ -6,7 +6,6 @@ from __future__ import annotations
 import importlib.util
 import os
 import random
-import re
 import shutil
 import sys
 import time
@@ -17,61 +16,20 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from beta_rl import runlock
+from beta_rl import build, runlock
 from beta_rl.checkpoint import check_resumable, load_checkpoint, load_newest
-from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
-from beta_rl.loggers import CSV_NAME, LOGGERS, RunLogger, check_logger, write_summary
-from beta_rl.models import MODELS
-from beta_rl.policies import action_bounds, validate_dist
+from beta_rl.loggers import CSV_NAME, write_summary
 from beta_rl.threads import intra_op_threads, job_threads
-from beta_rl.trainers import loop
-from beta_rl.trainers.checks import get, integer, number
-from beta_rl.trainers.common import GracefulStop
-from beta_rl.trainers.loop import algorithm_class
+from beta_rl.trainers.common import GracefulStop, resolve_device
 
 __all__ = ["preflight", "resolve_device", "train", "validate"]
 
-_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
-
 
 def validate(cfg: DictConfig) -> None:
-    """Check every user-settable value a run depends on; raise a one-line ``ConfigError``. The
-    run's own keys are checked here, the distribution's by its family
-    (:func:`~beta_rl.policies.validate_dist`) and the algorithm's by its class (``algo._target_``'s
-    ``validate``)."""
-    integer(cfg, "seed", 0)
-    integer(cfg, "total_frames", 1)
-    integer(cfg, "log_interval_frames", 1)
-    integer(cfg, "eval.interval_frames", 1)
-    integer(cfg, "eval.episodes", 1)
-    job_threads(get(cfg, "threads"))
-    device = get(cfg, "device")
-    if not isinstance(device, str) or not _DEVICE.match(device):
-        raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
-    validate_dist(cfg)
-    if get(cfg, "logger.backend") not in LOGGERS:
-        raise ConfigError(f"logger.backend={cfg.logger.backend}; allowed: {', '.join(LOGGERS)}")
-    if get(cfg, "model.name") not in MODELS:
-        raise ConfigError(f"model={cfg.model.name}; allowed: {', '.join(MODELS)}")
-    algorithm_class(cfg).validate(cfg)
-    resume = cfg.get("resume")
-    if resume is not None and resume != "auto" and not Path(str(resume)).is_file():
-        raise ConfigError(f"resume={resume}: no such checkpoint file; allowed: a path or auto")
-    integer(cfg, "checkpoint.interval_frames", 1)
-    integer(cfg, "checkpoint.keep", 1)
-    number(cfg, "checkpoint.replay_mb", 0.0, open_low=False)
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` → CUDA when available, else CPU; an explicit device must exist."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device={name}: CUDA is not available here; allowed: auto, cpu")
-    if name == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError("device=mps: MPS is not available here; allowed: auto, cpu")
-    return torch.device(name)
+    """Check every user-settable value a run depends on (:func:`beta_rl.build.validate`: the
+    checks of the classes that use them); raise a one-line ``ConfigError``."""
+    build.validate(cfg)
 
 
 def seed_everything(seed: int) -> None:
@@ -104,17 +62,11 @@ def preflight(cfg: DictConfig, run_dir: str | Path | None = None) -> dict[str, A
         ``resume=auto``, its ``"skipped"`` entry lists the newer files that were unreadable.
     """
     validate(cfg)
-    resolve_device(cfg.device)
-    check_logger(cfg.logger)
+    build.check_logger_settings(cfg)
     created = runlock.acquire(run_dir) if run_dir is not None else False
     try:
         state = _checkpoint_to_resume(cfg, run_dir)
-        env = make_env(cfg.env, num_envs=1)
-        try:
-            action_bounds(env.action_spec_unbatched, cfg.dist.name)  # the dist fits the actions
-            algorithm_class(cfg).check_env(cfg, env)  # e.g. the model fits the observations
-        finally:
-            env.close()
+        build.check_task(cfg)  # the dist fits the actions, the model the observations
         if not cfg.get("resume") and run_dir is not None and holds_a_run(run_dir):
             raise ConfigError(
                 f"hydra.run.dir={run_dir}: already holds a run (metrics.csv or checkpoints); "
@@ -142,7 +94,7 @@ def _checkpoint_to_resume(cfg: DictConfig, run_dir: str | Path | None) -> dict[s
     elif resume:
         state = load_checkpoint(resume)
     if state is not None:
-        check_resumable(state, cfg)
+        check_resumable(state, build.plain(cfg))
     return state
 
 
@@ -176,7 +128,6 @@ def train(cfg: DictConfig, run_dir: str | Path, jobs: int = 1) -> dict[str, Any]
 def _train(
     cfg: DictConfig, run_dir: Path, state: dict[str, Any] | None, auto: bool, jobs: int
 ) -> dict[str, Any]:
-    device = resolve_device(cfg.device)
     seed_everything(int(cfg.seed))
     name = f"{cfg.algo.name}-{cfg.dist.name}-{cfg.env.name}-s{cfg.seed}"
     resume_frames = int(state.get("frames", 0)) if state else None
@@ -192,27 +143,28 @@ def _train(
         )
         if state is None and holds_a_run(run_dir):
             resume_frames = -1  # rows logged before the first checkpoint: the fresh run redoes them
-    logger = RunLogger(
-        cfg.logger,
-        run_dir,
-        name,
-        cfg,
-        resume_frames=resume_frames,
-        resume_state=state.get("logger") if state else None,
-    )
+    logger = build.logger(cfg, run_dir, name, resume_frames, state.get("logger") if state else None)
     start = time.perf_counter()
     # SIGINT/SIGTERM (and submitit's SIGUSR2) stop the loop at the end of an iteration, with a
     # checkpoint there; the loggers are flushed and closed (wandb's offline run finished) before
     # Stopped reaches cli.py.
     with GracefulStop() as stop, intra_op_threads(job_threads(cfg.threads, jobs)):
         try:
-            result = loop.train(cfg, device, logger, run_dir, state, stop)
+            algo = build.algorithm(cfg)
+            if state is not None:
+                algo.load(state)
+            algo.learn(run_dir=run_dir, logger=logger, stop=stop, **build.learn_settings(cfg))
         finally:
             logger.close()
     if importlib.util.find_spec("matplotlib") is not None:  # the beta-rl[report] extra
         from beta_rl.report.figures import plot_learning_curve
 
         plot_learning_curve(run_dir, title=name)
-    result = {**result, "wall_time": time.perf_counter() - start, "run_dir": str(run_dir)}
+    result = {
+        "final_return": algo.last_eval,
+        "frames": algo.frames,
+        "wall_time": time.perf_counter() - start,
+        "run_dir": str(run_dir),
+    }
     write_summary(run_dir, result)  # last: the mark that the run ended
     return result

@@ -4,30 +4,30 @@ from __future__ import annotations
 
 import pytest
 import torch
-from omegaconf import OmegaConf
 from torchrl.envs.utils import check_env_specs
 
-from beta_rl.envs import make_env, max_episode_steps, observation_samples
+from beta_rl.envs import make_env, observation_samples
 from beta_rl.errors import ConfigError
 from beta_rl.objectives import ActorCriticLoss
 from beta_rl.trainers.actor_critic import build
 
-MOUNTAINCAR = OmegaConf.create({"name": "mountaincar", "id": "MountainCarContinuous-v0"})
-PENDULUM = OmegaConf.create({"name": "pendulum", "id": "Pendulum-v1"})
+MOUNTAINCAR = "MountainCarContinuous-v0"
+PENDULUM = "Pendulum-v1"
 
 
-@pytest.mark.parametrize("cfg", [MOUNTAINCAR, PENDULUM], ids=["mountaincar", "pendulum"])
-def test_make_env_passes_torchrl_checks(cfg):
-    env = make_env(cfg, num_envs=3, seed=0)
+@pytest.mark.parametrize("env_id", [MOUNTAINCAR, PENDULUM], ids=["mountaincar", "pendulum"])
+def test_make_env_passes_torchrl_checks(env_id):
+    env = make_env(env_id, envs=3, seed=0)
     assert env.batch_size == (3,)
     check_env_specs(env)
-    assert max_episode_steps(cfg) in (200, 999)
+    assert env.factory.max_episode_steps in (200, 999)
+    assert env.factory(2).batch_size == (2,)  # more copies of the same task
 
 
 def test_env_receives_the_clipped_action_and_the_data_keeps_the_policy_action():
     outs = []
     for value in (5.0, 1.0):
-        env = make_env(MOUNTAINCAR, num_envs=2, seed=7)
+        env = make_env(MOUNTAINCAR, envs=2, seed=7)
         td = env.reset()
         td["action"] = torch.full((2, 1), value)
         outs.append(env.step(td))
@@ -38,7 +38,7 @@ def test_env_receives_the_clipped_action_and_the_data_keeps_the_policy_action():
 
 
 def test_nan_action_is_rejected():
-    env = make_env(PENDULUM, num_envs=1, seed=0)
+    env = make_env(PENDULUM, envs=1, seed=0)
     td = env.reset()
     td["action"] = torch.full((1, 1), float("nan"))
     with pytest.raises(ValueError, match="NaN action"):
@@ -47,26 +47,19 @@ def test_nan_action_is_rejected():
 
 def test_unknown_env_id_is_a_config_error():
     with pytest.raises(ConfigError, match="env.id=NoSuchEnv-v9"):
-        make_env(OmegaConf.create({"name": "x", "id": "NoSuchEnv-v9"}))
+        make_env("NoSuchEnv-v9")
 
 
 def test_observation_samples_cover_a_bounded_space():
-    env = make_env(PENDULUM, num_envs=2, seed=0)
+    env = make_env(PENDULUM, envs=2, seed=0)
     x = observation_samples(env, 1000, seed=0)
     assert x.shape == (1000, 3)
     assert x[:, 2].min() < -6 and x[:, 2].max() > 6  # θ̇ spans [-8, 8]
 
 
 def _setup(dist="beta"):
-    cfg = OmegaConf.create(
-        {
-            "seed": 0,
-            "dist": {"name": dist},
-            "algo": {"rbf": {"bandwidths": [5.0, 2.0, 1.0, 0.5], "components": 100}},
-        }
-    )
-    env = make_env(PENDULUM, num_envs=8, seed=0)
-    actor, critic = build(cfg, env.action_spec_unbatched, observation_samples(env, 1000, 0))
+    env = make_env(PENDULUM, envs=8, seed=0)
+    actor, critic = build(env.action_spec_unbatched, observation_samples(env, 1000, 0), dist=dist)
     # Non-zero critic weights, so V(s') matters.
     torch.nn.init.normal_(critic.module[1].weight, std=1.0)
     with torch.no_grad():
@@ -133,9 +126,7 @@ def test_gradients_reach_only_their_own_networks():
 
 
 def test_observation_samples_of_an_unbounded_space_come_from_a_rollout():
-    env = make_env(
-        OmegaConf.create({"name": "ip", "id": "InvertedPendulum-v5"}), num_envs=4, seed=0
-    )
+    env = make_env("InvertedPendulum-v5", envs=4, seed=0)
     x = observation_samples(env, 400, seed=0)
     assert x.shape == (400, 4) and x.dtype == torch.float32
     assert x.std(0).min() > 0  # real, varied states, not samples of an infinite box
@@ -149,8 +140,7 @@ def test_evaluate_returns_the_mean_first_episode_return(env_id, horizon):
     from beta_rl.policies import make_actor
     from beta_rl.trainers.common import evaluate
 
-    cfg = OmegaConf.create({"name": "x", "id": env_id})
-    env_a, env_b = make_env(cfg, num_envs=3, seed=5), make_env(cfg, num_envs=3, seed=5)
+    env_a, env_b = make_env(env_id, envs=3, seed=5), make_env(env_id, envs=3, seed=5)
     torch.manual_seed(0)
     obs_dim = env_a.observation_spec["observation"].shape[-1]
     actor = make_actor(nn.Linear(obs_dim, 2), env_a.action_spec_unbatched, "beta")

@@ -7,7 +7,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Unbounded
 from torchrl.envs.utils import check_env_specs
@@ -17,13 +16,9 @@ from beta_rl.envs.gym_batch import GymBatchEnv
 from beta_rl.errors import ConfigError
 
 
-def _cfg(env_id: str, **kwargs):
-    return OmegaConf.create({"name": "t", "id": env_id, "kwargs": kwargs})
-
-
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "InvertedDoublePendulum-v5"])
 def test_passes_torchrl_checks_and_specs_follow_the_spaces(env_id):
-    env = make_env(_cfg(env_id), num_envs=3, seed=0)
+    env = make_env(env_id, envs=3, seed=0)
     check_env_specs(env)
     spec = env.observation_spec["observation"]
     assert spec.dtype == torch.float32 and spec.shape == (
@@ -40,7 +35,7 @@ def test_steps_match_gymnasium_copy_by_copy_across_episode_ends():
     gymnasium env's. At an episode's end ``("next", "observation")`` is the final observation
     (not the next episode's first), and the reset copy continues from gymnasium's own reset."""
     n, steps, seed = 3, 40, 11
-    env = make_env(_cfg("InvertedDoublePendulum-v5"), num_envs=n, seed=seed)
+    env = make_env("InvertedDoublePendulum-v5", envs=n, seed=seed)
     refs = [gym.make("InvertedDoublePendulum-v5") for _ in range(n)]
     ref_obs = [r.reset(seed=seed + i)[0] for i, r in enumerate(refs)]
     rng = np.random.default_rng(0)
@@ -67,7 +62,7 @@ def test_steps_match_gymnasium_copy_by_copy_across_episode_ends():
 
 
 def test_time_limit_truncates_and_keeps_the_final_observation():
-    env = make_env(_cfg("Pendulum-v1", max_episode_steps=5), num_envs=2, seed=0)
+    env = make_env("Pendulum-v1", max_episode_steps=5, envs=2, seed=0)
     data = env.rollout(7, break_when_any_done=False)
     truncated = data["next", "truncated"].squeeze(-1)
     assert truncated[:, 4].all() and not truncated[:, :4].any() and not truncated[:, 5:].any()
@@ -78,7 +73,7 @@ def test_time_limit_truncates_and_keeps_the_final_observation():
 
 
 def test_returned_observations_do_not_change_with_later_steps():
-    env = make_env(_cfg("Pendulum-v1"), num_envs=2, seed=0)
+    env = make_env("Pendulum-v1", envs=2, seed=0)
     td = env.reset()
     first = td["observation"].clone()
     held = td["observation"]
@@ -91,7 +86,7 @@ def test_returned_observations_do_not_change_with_later_steps():
 def test_collector_batches_hold_consistent_transitions():
     """Through TorchRL's collector: each step's next observation is the following step's
     observation except where the episode ended."""
-    env = make_env(_cfg("InvertedPendulum-v5"), num_envs=4, seed=3)
+    env = make_env("InvertedPendulum-v5", envs=4, seed=3)
     collector = Collector(env, None, frames_per_batch=400, total_frames=400)
     batch = next(iter(collector))
     collector.shutdown()
@@ -104,6 +99,6 @@ def test_unsupported_spaces_get_one_line():
     with pytest.raises(
         ConfigError, match=r"env.id=FrozenLake-v1: observation space Discrete\(16\)"
     ):
-        make_env(_cfg("FrozenLake-v1"), num_envs=1)
+        make_env("FrozenLake-v1", envs=1)
     discrete = GymBatchEnv([lambda: gym.make("CartPole-v1")], "CartPole-v1")
     assert discrete.action_spec.space.n == 2  # kept, so that the policy check names it

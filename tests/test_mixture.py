@@ -272,11 +272,11 @@ SPEC = Bounded(low=LOW, high=HIGH, shape=(2,))
 
 
 def test_head_size_and_layout():
-    assert head_size({"name": "beta"}, 3) == 6
-    assert head_size({"name": "beta_mixture", "components": 4}, 3) == 4 * (1 + 6)
-    assert head_size(compose_config("dist=beta_mixture").dist, 2) == 2 * (1 + 4)
+    assert head_size("beta", 3) == 6
+    assert head_size("beta_mixture", 3, {"components": 4}) == 4 * (1 + 6)
+    assert head_size("beta_mixture", 2) == 2 * (1 + 4)  # conf/dist/beta_mixture.yaml's K = 2
     with pytest.raises(ConfigError, match=r"^dist.components=0: must be an integer >= 1$"):
-        head_size({"name": "beta_mixture", "components": 0}, 3)
+        head_size("beta_mixture", 3, {"components": 0})
     x = torch.randn(7, 3 * (1 + 2 * 2))
     logits, a, b = BetaMixtureHead(3, 2)(x)
     assert logits.shape == (7, 3) and a.shape == b.shape == (7, 3, 2)
@@ -297,7 +297,7 @@ def test_head_size_and_layout():
 
 def test_actor_writes_and_rebuilds_the_mixture():
     torch.manual_seed(0)
-    actor = make_actor(nn.Linear(5, head_size({"name": "beta_mixture"}, 2)), SPEC, "beta_mixture")
+    actor = make_actor(nn.Linear(5, head_size("beta_mixture", 2)), SPEC, "beta_mixture")
     td = actor(TensorDict({"observation": torch.randn(64, 5)}, [64]))
     assert td["logits"].shape == (64, 2) and td["alpha"].shape == td["beta"].shape == (64, 2, 2)
     assert ((td["action"] >= LOW) & (td["action"] <= HIGH)).all()
@@ -334,7 +334,7 @@ def train_bandit(dist: str, seed: int = 0, steps: int = 300, entropy_coeff: floa
     (seen: weights 1.0/0.0 after 300 steps)."""
     torch.manual_seed(seed)
     spec = Bounded(low=-torch.ones(1), high=torch.ones(1), shape=(1,))
-    net = nn.Linear(1, head_size({"name": dist}, 1))
+    net = nn.Linear(1, head_size(dist, 1))
     nn.init.zeros_(net.weight)
     nn.init.zeros_(net.bias)
     actor = make_actor(net, spec, dist)

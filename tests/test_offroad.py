@@ -15,6 +15,7 @@ from gymnasium.utils.env_checker import check_env
 from torchrl.envs.utils import check_env_specs
 
 import beta_rl  # noqa: F401  (registers beta_rl/OffRoad-v0)
+from beta_rl import build
 from beta_rl.envs import make_env
 from beta_rl.envs.offroad import GYM_ID, OffRoadEnv, OffRoadSim
 from beta_rl.envs.terrain import BUNDLED_MAPS, TerrainConfig, load_map, procedural_maps
@@ -335,14 +336,13 @@ def test_rgb_array_frames_show_the_vehicle_and_its_path():
 
 # -- the task in the training stack ---------------------------------------------------------------
 def test_make_env_builds_the_batched_task_and_checks_its_kwargs():
-    cfg = compose_config("env=atv").env
-    env = make_env(cfg, num_envs=5, seed=0)
+    env = build.env_factory(compose_config("env=atv"))(5, seed=0)
     assert isinstance(env.base_env, OffRoadEnv) and env.batch_size == torch.Size([5])
     td = env.rollout(3)
     assert "episode_reward" in td["next"].keys()  # noqa: SIM118
-    bad = compose_config("env=atv", "env.kwargs.max_speed_kmh=3").env
+    bad = build.env_factory(compose_config("env=atv", "env.kwargs.max_speed_kmh=3"))
     with pytest.raises(ConfigError, match="env.kwargs"):
-        make_env(bad, num_envs=1, seed=0)
+        bad(1, seed=0)
 
 
 @pytest.mark.slow
@@ -396,8 +396,7 @@ def test_atv_config_errors():
     ):
         with pytest.raises(ConfigError, match=match):
             preflight(compose_config(*args, "logger=none"))
-    cfg = compose_config("algo=trpo", "env=pendulum", "model=conv")
-    env = make_env(cfg.env, num_envs=1, seed=0)
+    env = make_env("Pendulum-v1", envs=1, seed=0)
     with pytest.raises(ConfigError, match="model=conv needs an image"):
-        Networks(cfg.model, env.observation_spec)
+        Networks(env.observation_spec, "conv")
     env.close()

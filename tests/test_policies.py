@@ -26,7 +26,7 @@ from beta_rl.policies import (
     register_family,
 )
 from beta_rl.train import validate
-from beta_rl.trainers.common import actor_from_config, policy_metrics
+from beta_rl.trainers.common import policy_metrics
 
 LOW = torch.tensor([-2.0, 0.0, 10.0])
 HIGH = torch.tensor([2.0, 1.0, 40.0])
@@ -154,7 +154,7 @@ def shifted_beta(monkeypatch):
 def test_a_family_registered_outside_the_library_is_built_validated_and_logged(shifted_beta):
     torch.manual_seed(0)
     assert param_keys("shifted_beta") == ("a", "b")
-    assert head_size({"name": "shifted_beta"}, 3) == 6
+    assert head_size("shifted_beta", 3) == 6
     actor = make_actor(nn.Linear(5, 6), spec(3), "shifted_beta")
     td = actor(obs())
     assert ((td["action"] >= LOW) & (td["action"] <= HIGH)).all()
@@ -166,7 +166,7 @@ def test_a_family_registered_outside_the_library_is_built_validated_and_logged(s
     cfg = compose_config("dist=beta")
     cfg.dist.name = "shifted_beta"
     validate(cfg)
-    td = actor_from_config(cfg.dist, nn.Linear(5, head_size(cfg.dist, 3)), spec(3))(obs())
+    td = make_actor(nn.Linear(5, head_size("shifted_beta", 3)), spec(3), "shifted_beta")(obs())
     metrics = policy_metrics(td, "shifted_beta", (LOW, HIGH))
     assert set(metrics) == {"policy/a", "policy/b", "policy/clipped"}
     assert metrics["policy/a"] == pytest.approx(td["a"].mean().item())

@@ -7,6 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from beta_rl import build
 from beta_rl.checkpoint import load_checkpoint
 from beta_rl.distributions import policy_entropy
 from beta_rl.errors import ConfigError
@@ -76,7 +77,7 @@ def test_clip_objective_matches_hand_computation(dist):
         "algo.entropy_coeff=0.01",
     )
     torch.manual_seed(0)
-    algo = PPO(cfg, torch.device("cpu"))
+    algo = build.algorithm(cfg)
     td = _batch(algo)
     with torch.no_grad():  # move the policy so that the ratios leave [1 − ε, 1 + ε]
         for p in algo.loss.actor_network_params.values(True, True):
@@ -111,7 +112,7 @@ def _collected_minibatch(
     critic's output shifted by the mean error, so that some values are near their targets."""
     cfg = compose_config(*TINY, "algo.frames_per_batch=128", *overrides)
     torch.manual_seed(seed)
-    algo = PPO(cfg, torch.device("cpu"))
+    algo = build.algorithm(cfg)
     collector = algo.make_collector(128, seed)
     batch = next(iter(collector))
     collector.shutdown()
@@ -135,7 +136,7 @@ def _reference(algo: PPO, td: TensorDict) -> tuple[TensorDict, list[torch.Tensor
     torch.manual_seed(1)  # the entropy's sample estimate, where there is one
     out = algo.loss(td.clone())
     (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
-    norm = torch.nn.utils.clip_grad_norm_(algo.step.params, float(algo.cfg.algo.max_grad_norm))
+    norm = torch.nn.utils.clip_grad_norm_(algo.step.params, algo.args["max_grad_norm"])
     grads = [p.grad.clone() for p in algo.step.params]
     for p in algo.step.params:
         p.grad = None
@@ -230,7 +231,7 @@ def test_update_moves_the_collecting_actor_and_the_entropy_bonus_has_a_gradient(
     with tanh_normal (no closed-form entropy) the bonus reaches the policy's parameters."""
     cfg = compose_config(*TINY, "dist=tanh_normal", "algo.entropy_coeff=1.0")
     torch.manual_seed(0)
-    algo = PPO(cfg, torch.device("cpu"))
+    algo = build.algorithm(cfg)
     stepped = {id(p) for group in algo.optim.param_groups for p in group["params"]}
     held = [*algo.actor.parameters(), *algo.gae.value_network.parameters()]
     assert {id(p) for p in held} == stepped
@@ -316,11 +317,11 @@ def test_evaluation_reports_length_forward_velocity_and_distance_on_hopper():
 
     cfg = compose_config(*TINY, "env=hopper", "dist=beta")
     torch.manual_seed(1)
-    algo = PPO(cfg, torch.device("cpu"))
+    algo = build.algorithm(cfg)
     with torch.no_grad():  # a policy that moves and falls at different steps (39, 72, 115)
         for p in algo.step.params:
             p.add_(2.0 * torch.randn_like(p))
-    env = make_eval_env(cfg.env, 3, seed=7)
+    env = make_eval_env(algo.env, 3, seed=7)
     got = evaluate(env, algo.actor, 1000)
     env.close()
     lengths, velocities, distances = [], [], []

@@ -231,16 +231,13 @@ def test_a_run_killed_with_sigkill_resumes_to_its_budget(tmp_path, algo):
 
 
 def test_resuming_in_place_drops_the_rows_logged_after_the_checkpoint(tmp_path):
-    from omegaconf import OmegaConf
-
     from beta_rl.loggers import RunLogger
 
-    cfg = OmegaConf.create({"backend": "csv"})
-    logger = RunLogger(cfg, tmp_path, "x")
+    logger = RunLogger(tmp_path, "csv", name="x")
     for frames in (100, 200, 300):
         logger.log({"train/frames": frames, "loss": 1.0}, frames)
     logger.close()
-    logger = RunLogger(cfg, tmp_path, "x", resume_frames=200)  # the checkpoint was at 200
+    logger = RunLogger(tmp_path, "csv", name="x", resume_frames=200)  # the checkpoint was at 200
     logger.log({"train/frames": 300, "loss": 2.0}, 300)
     logger.close()
     series = read_metrics(tmp_path)
@@ -249,17 +246,19 @@ def test_resuming_in_place_drops_the_rows_logged_after_the_checkpoint(tmp_path):
 
 
 def test_dashboard_tags_name_algo_dist_env_and_replay_ratio():
+    from beta_rl.build import plain
     from beta_rl.loggers import run_tags
 
     cfg = compose_config("algo=acer", "dist=gaussian", "env=atv", "replay_ratio=0.25")
-    assert run_tags(cfg, ["paper"]) == [
+    assert run_tags(plain(cfg), ["paper"]) == [
         "algo=acer",
         "dist=gaussian",
         "env=atv",
         "replay_ratio=0.25",
         "paper",
     ]
-    assert run_tags(compose_config("algo=trpo")) == ["algo=trpo", "dist=beta", "env=pendulum"]
+    trpo = plain(compose_config("algo=trpo"))
+    assert run_tags(trpo) == ["algo=trpo", "dist=beta", "env=pendulum"]
 
 
 @pytest.mark.parametrize("backend", ["csv", "tensorboard", "wandb"])
@@ -267,18 +266,18 @@ def test_a_resumed_logger_continues_where_its_checkpoint_left_off(tmp_path, back
     """Steps 100, 200, 300 logged, a checkpoint at 200, then the run resumed from it logs 300
     again: every backend ends with one value per step, the resumed one at 300 (wandb: the same
     run id, so `wandb sync` puts both processes into one run)."""
-    from omegaconf import OmegaConf
-
     from beta_rl.loggers import RunLogger
 
-    cfg = OmegaConf.create({"backend": backend, "mode": "offline", "project": "t"})
-    logger = RunLogger(cfg, tmp_path, "x")
+    settings = {"mode": "offline", "project": "t"}
+    logger = RunLogger(tmp_path, backend, name="x", **settings)
     for frames in (100, 200, 300):
         logger.log({"loss": frames / 100}, frames)
         if frames == 200:
             saved = logger.state_dict()
     logger.close()
-    logger = RunLogger(cfg, tmp_path, "x", resume_frames=200, resume_state=saved)
+    logger = RunLogger(
+        tmp_path, backend, name="x", resume_frames=200, resume_state=saved, **settings
+    )
     logger.log({"loss": 30.0}, 300)
     if backend == "wandb":
         assert logger.logger.experiment.id == saved["torchrl"]["local"]["id"]
@@ -321,11 +320,10 @@ def no_wandb_account(tmp_path, monkeypatch):
 def test_every_logger_setting_works_without_an_account_or_network(
     tmp_path, setting, no_wandb_account
 ):
-    from omegaconf import OmegaConf
-
     from beta_rl.loggers import RunLogger
 
-    logger = RunLogger(OmegaConf.create(LOGGER_SETTINGS[setting]), tmp_path / "run", "x")
+    settings = dict(LOGGER_SETTINGS[setting])
+    logger = RunLogger(tmp_path / "run", settings.pop("backend"), name="x", **settings)
     logger.log({"loss": 1.0}, 10)
     logger.close()
     assert read_metrics(tmp_path / "run")["loss"] == [(10, 1.0)]
@@ -344,8 +342,6 @@ def test_online_wandb_fails_at_once_with_one_line(
 ):
     """logger.mode=online without an account, or without a server that answers, stops before
     wandb is started (which would prompt for a login, or retry for minutes)."""
-    from omegaconf import OmegaConf
-
     from beta_rl.errors import ConfigError
     from beta_rl.loggers import RunLogger
 
@@ -353,9 +349,8 @@ def test_online_wandb_fails_at_once_with_one_line(
         monkeypatch.setenv("WANDB_API_KEY", key)
     if base:
         monkeypatch.setenv("WANDB_BASE_URL", base)
-    cfg = OmegaConf.create({"backend": "wandb", "mode": "online", "project": "t"})
     with pytest.raises(ConfigError) as err:
-        RunLogger(cfg, tmp_path / "run", "x")
+        RunLogger(tmp_path / "run", "wandb", name="x", mode="online", project="t")
     message = str(err.value)
     assert message.startswith(expected) and "\n" not in message
     assert "allowed" in message and "offline" in message

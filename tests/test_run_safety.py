@@ -19,7 +19,7 @@ from beta_rl import runlock
 from beta_rl.checkpoint import load_checkpoint, safe_load
 from beta_rl.errors import ConfigError, DiskFull
 from beta_rl.loggers import RunLogger, read_metrics
-from tests.conftest import ROOT, compose_config
+from tests.conftest import ROOT
 
 TINY = (
     "algo.num_envs=4",
@@ -327,8 +327,7 @@ def test_a_full_disk_stops_the_run_with_one_line_and_resume_continues(tmp_path, 
 
 def test_metrics_on_a_full_disk_stop_with_one_error_and_a_cut_row_is_dropped(tmp_path, small_fs):
     folder = small_fs(tmp_path / "fs", "16k")
-    cfg = compose_config("logger=none")
-    logger = RunLogger(cfg.logger, folder, "t")
+    logger = RunLogger(folder, "none", name="t")
     with pytest.raises(DiskFull) as err:
         for frames in range(100_000):
             logger.log({"train/frames": frames, "train/episode_return": 1.0 / 3}, frames)
@@ -336,7 +335,7 @@ def test_metrics_on_a_full_disk_stop_with_one_error_and_a_cut_row_is_dropped(tmp
     logger.close()
     reached = frames
     subprocess.run(["mount", "-o", "remount,size=8m", str(folder)], check=True)
-    resumed = RunLogger(cfg.logger, folder, "t", resume_frames=reached - 10)
+    resumed = RunLogger(folder, "none", name="t", resume_frames=reached - 10)
     resumed.close()
     rows = (folder / "metrics.csv").read_text().splitlines()
     assert all(len(r.split(",")) == 4 for r in rows)  # the half-written row is gone

@@ -29,7 +29,7 @@ def test_conjugate_gradient_solves_spd_systems(n):
 def tiny(dist: str, obs_dim: int = 3, act_dim: int = 2, batch: int = 256, seed: int = 0):
     torch.manual_seed(seed)
     spec = Bounded(low=-torch.ones(act_dim), high=2 * torch.ones(act_dim), shape=(act_dim,))
-    out = head_size({"name": dist}, act_dim)
+    out = head_size(dist, act_dim)
     net = nn.Sequential(nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, out))
     actor = make_actor(net, spec, dist)
     critic = ValueOperator(

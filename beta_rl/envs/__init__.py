@@ -18,12 +18,13 @@ MuJoCo), ``RewardSum`` (``episode_reward``) and ``StepCounter`` (``step_count``)
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from functools import partial
+from typing import Any
 
 import gymnasium as gym
 import torch
-from omegaconf import DictConfig, OmegaConf
 from torchrl.data import Bounded, TensorSpec
 from torchrl.envs import (
     Compose,
@@ -45,11 +46,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 __all__ = [
     "ClipAction",
+    "EnvFactory",
     "GymBatchEnv",
     "OffRoadEnv",
-    "env_kwargs",
     "make_env",
-    "max_episode_steps",
     "observation_samples",
 ]
 
@@ -79,22 +79,63 @@ class ClipAction(Transform):
         return torch.maximum(torch.minimum(action, self.high), self.low)
 
 
-def max_episode_steps(cfg: DictConfig) -> int:
-    """The task's time limit (gymnasium's ``TimeLimit``), or ``env.kwargs.max_episode_steps``."""
-    limit = env_kwargs(cfg).get("max_episode_steps") or gym.spec(cfg.id).max_episode_steps
-    if not limit:
-        raise ConfigError(f"env.id={cfg.id} has no time limit; set env.kwargs.max_episode_steps")
-    return int(limit)
+@dataclass(frozen=True)
+class EnvFactory:
+    """Copies of one task: what :func:`make_env` builds, without the batch size and the seed.
+
+    Picklable (collector workers and evaluation build their own copies with it). An env that
+    :func:`make_env` returned carries its factory as ``env.factory``.
+
+    Attributes:
+        id: a gymnasium environment id, or ``beta_rl/OffRoad-v0`` (the ATV task, batched).
+        kwargs: keyword arguments of ``gymnasium.make`` (of :class:`OffRoadEnv` for the ATV task).
+        envs: the copies of one batch: what one collector worker steps together.
+        forward_velocity: the step ``info`` entry of a locomotion task's forward velocity
+            (MuJoCo's ``x_velocity``), which evaluation reports; ``None``: none.
+    """
+
+    id: str
+    kwargs: Mapping[str, Any] = field(default_factory=dict)
+    envs: int = 1
+    forward_velocity: str | None = None
+
+    def __call__(
+        self,
+        num_envs: int | None = None,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+        info_keys: Sequence[str] = (),
+    ) -> TransformedEnv:
+        """``num_envs`` copies (default :attr:`envs`) seeded ``seed, seed + 1, ...``
+        (:func:`make_env`)."""
+        return make_env(
+            self.id,
+            envs=self.envs if num_envs is None else num_envs,
+            seed=seed,
+            device=device,
+            info_keys=info_keys,
+            forward_velocity=self.forward_velocity,
+            **self.kwargs,
+        )
+
+    @property
+    def max_episode_steps(self) -> int:
+        """The task's time limit: ``kwargs["max_episode_steps"]``, else gymnasium's ``TimeLimit``."""
+        limit = self.kwargs.get("max_episode_steps") or _spec(self.id).max_episode_steps
+        if not limit:
+            raise ConfigError(
+                f"env.id={self.id} has no time limit; set env.kwargs.max_episode_steps"
+            )
+        return int(limit)
 
 
-def env_kwargs(cfg: DictConfig) -> dict:
-    """``env.kwargs`` as plain Python containers (for gymnasium.make and OffRoadEnv)."""
-    kwargs = cfg.get("kwargs") or {}
-    return (
-        OmegaConf.to_container(kwargs, resolve=True)
-        if isinstance(kwargs, DictConfig)
-        else dict(kwargs)
-    )
+def _spec(env_id: str) -> gym.envs.registration.EnvSpec:
+    try:
+        return gym.spec(env_id)
+    except gym.error.Error as err:
+        raise ConfigError(
+            f"env.id={env_id}: not a registered gymnasium environment ({err})"
+        ) from None
 
 
 def _gym_factory(env_id: str, kwargs: dict) -> gym.Env:
@@ -102,52 +143,57 @@ def _gym_factory(env_id: str, kwargs: dict) -> gym.Env:
 
 
 def make_env(
-    cfg: DictConfig,
-    num_envs: int = 1,
+    env_id: str,
+    envs: int = 1,
     seed: int | None = None,
+    *,
     device: str | torch.device = "cpu",
     info_keys: Sequence[str] = (),
+    forward_velocity: str | None = None,
+    **kwargs: Any,
 ) -> TransformedEnv:
-    """Build a batch of ``num_envs`` copies of the task described by an ``env/*.yaml`` config.
+    """A batch of ``envs`` copies of a task, as one TorchRL environment.
 
     Args:
-        cfg: the ``env`` config group (``id``, optional ``kwargs``).
-        num_envs: the batch size.
+        env_id: a gymnasium environment id (``"InvertedPendulum-v5"``, your own registered
+            task), or ``"beta_rl/OffRoad-v0"``, the ATV task.
+        envs: the batch size.
         seed: seeds the copies ``seed, seed + 1, ...``; ``None`` leaves them unseeded.
         device: where the TensorDicts are put (the simulation runs on CPU).
         info_keys: entries of a gymnasium task's step ``info`` returned as entries of the
             step's TensorDict (:class:`~beta_rl.envs.gym_batch.GymBatchEnv`), e.g. the
             ``x_velocity`` that evaluation reports for the locomotion tasks.
+        forward_velocity: the ``info`` entry of the task's forward velocity, for evaluation to
+            report (its ``factory`` keeps it; this env returns it only if in ``info_keys``).
+        **kwargs: the task's own arguments (``gymnasium.make``'s, or :class:`OffRoadEnv`'s).
 
     Returns:
-        A ``TransformedEnv`` with ``batch_size=[num_envs]``.
+        A ``TransformedEnv`` with ``batch_size=[envs]``; its ``factory`` (an :class:`EnvFactory`)
+        builds more copies, as the algorithms do for their workers and evaluation.
     """
-    kwargs = env_kwargs(cfg)
-    if cfg.id == OFFROAD_ID:
+    factory = EnvFactory(env_id, kwargs, int(envs), forward_velocity)
+    if env_id == OFFROAD_ID:
         try:
-            base = OffRoadEnv(batch_size=[num_envs], device=device, seed=seed or 0, **kwargs)
+            base = OffRoadEnv(batch_size=[envs], device=device, seed=seed or 0, **kwargs)
         except ConfigError:  # already names its key (a bad map file)
             raise
         except (TypeError, ValueError) as err:
             raise ConfigError(f"env.kwargs: {err}") from None
-        return TransformedEnv(base, Compose(RewardSum(), StepCounter()))
-    try:
-        gym.spec(cfg.id)
-    except gym.error.Error as err:
-        raise ConfigError(
-            f"env.id={cfg.id}: not a registered gymnasium environment ({err})"
-        ) from None
+        env = TransformedEnv(base, Compose(RewardSum(), StepCounter()))
+        env.factory = factory
+        return env
+    _spec(env_id)
     try:
         base = GymBatchEnv(
-            [partial(_gym_factory, cfg.id, kwargs) for _ in range(num_envs)],
-            cfg.id,
+            [partial(_gym_factory, env_id, kwargs) for _ in range(envs)],
+            env_id,
             device=device,
             info_keys=info_keys,
         )
     except gym.error.DependencyNotInstalled as err:  # a MuJoCo task without the mujoco package
         extra = "beta-rl[mujoco]" if "mujoco" in str(err).lower() else "its package"
         raise ConfigError(
-            f"env.id={cfg.id}: needs a package not installed here ({str(err).splitlines()[0]}); "
+            f"env.id={env_id}: needs a package not installed here ({str(err).splitlines()[0]}); "
             f"allowed: install {extra}, or a task whose packages are installed"
         ) from None
     spec = base.action_spec
@@ -158,6 +204,7 @@ def make_env(
     env = TransformedEnv(base, Compose(*transforms, RewardSum(), StepCounter()))
     if seed is not None:
         env.set_seed(seed)
+    env.factory = factory
     return env
 
 

@@ -6,7 +6,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
-from omegaconf import OmegaConf
 
 
 def atv_rollouts(
@@ -21,22 +20,20 @@ def atv_rollouts(
     from tensordict import TensorDict
     from torchrl.envs import ExplorationType, set_exploration_type
 
+    from beta_rl import build
     from beta_rl.checkpoint import load_checkpoint
-    from beta_rl.envs import env_kwargs
     from beta_rl.envs.offroad import GYM_ID
-    from beta_rl.trainers.loop import algorithm_class
 
     fig = Figure(figsize=(2.6 * episodes, 2.9 * len(run_dirs)), dpi=100)
     axes = fig.subplots(len(run_dirs), episodes, squeeze=False)
     for row, run in zip(axes, run_dirs, strict=True):
         state = load_checkpoint(Path(run) / "checkpoints" / "last.pt")
-        cfg = OmegaConf.create(state["config"])
-        if cfg.env.id != GYM_ID:
-            raise KeyError(f"{run}: env.id={cfg.env.id}; --rollouts draws the off-road task only")
-        algo = algorithm_class(cfg)(cfg, torch.device("cpu"))  # the run's networks
-        algo.loss.load_state_dict(state["loss"])
-        actor = algo.actor
-        env = gym.make(GYM_ID, render_mode="rgb_array", **env_kwargs(cfg.env))
+        env_id = (state.get("config") or {}).get("env", {}).get("id")
+        if env_id != GYM_ID:
+            raise KeyError(f"{run}: env.id={env_id}; --rollouts draws the off-road task only")
+        algo = build.from_checkpoint(state)  # the run's algorithm and trained networks
+        actor, config = algo.actor, algo.config
+        env = gym.make(GYM_ID, render_mode="rgb_array", **algo.env.kwargs)
         for e, ax in enumerate(row):
             obs, _ = env.reset(seed=seed + e)
             total, done = 0.0, False
@@ -50,8 +47,11 @@ def atv_rollouts(
             ax.set_yticks([])
             ax.set_title(f"return {total:.1f}", fontsize=8)
             if e == 0:
-                ratio = f" r={cfg.replay_ratio}" if cfg.algo.name == "acer" else ""
-                ax.set_ylabel(f"{cfg.algo.name} {cfg.dist.name}{ratio} s{cfg.seed}", fontsize=8)
+                name = config["algo"]["name"]
+                ratio = f" r={config['replay_ratio']}" if name == "acer" else ""
+                ax.set_ylabel(
+                    f"{name} {config['dist']['name']}{ratio} s{config['seed']}", fontsize=8
+                )
         env.close()
     fig.tight_layout()
     fig.savefig(out)

@@ -27,27 +27,27 @@ import time
 import traceback
 import warnings
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
 
 import torch
 import torch.multiprocessing as mp
-from omegaconf import DictConfig
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch.func import functional_call, grad
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 
+from beta_rl import checks
 from beta_rl.checkpoint import rng_state, safe_load, set_rng_state
-from beta_rl.envs import make_env
 from beta_rl.errors import ConfigError
 from beta_rl.models import RunningNorm
 from beta_rl.objectives.acer import OUT_KEYS, ACERLoss
 from beta_rl.policies import action_bounds, param_keys
-from beta_rl.trainers import checks, common
-from beta_rl.trainers.common import mlp_actor_critic, num_workers
-from beta_rl.trainers.loop import Algorithm, Metrics
+from beta_rl.trainers import common
+from beta_rl.trainers.common import mlp_actor_critic, task_specs
+from beta_rl.trainers.common import num_workers as num_workers_of
+from beta_rl.trainers.loop import Algorithm, Metrics, own_args
 
 __all__ = [
     "ACER",
@@ -70,13 +70,14 @@ def replay_bytes(buffer: ReplayBuffer) -> int:
     return int(buffer.storage[0:1].bytes()) * buffer.storage.max_size
 
 
-def build(cfg: DictConfig, observation_spec, action_spec):
-    """Actor, V and A networks (:func:`~beta_rl.trainers.common.mlp_actor_critic`, then the
+def build(observation_spec, action_spec, *, hidden: Sequence[int], **policy: Any):
+    """Actor, V and A networks (:func:`~beta_rl.trainers.common.mlp_actor_critic` with the
+    ``policy`` settings ``dist``, ``dist_options``, ``model``, ``model_options``, then the
     advantage MLP of the stochastic dueling network) and their shared observation norm."""
-    nets, actor, value = mlp_actor_critic(cfg, observation_spec, action_spec)
-    low, high = action_bounds(action_spec, cfg.dist.name)
+    nets, actor, value = mlp_actor_critic(observation_spec, action_spec, hidden=hidden, **policy)
+    low, high = action_bounds(action_spec, policy["dist"])
     advantage = TensorDictModule(
-        nets.advantage(low, high, list(cfg.algo.hidden)),
+        nets.advantage(low, high, list(hidden)),
         in_keys=[*nets.in_keys, "action"],
         out_keys=["advantage"],
     )
@@ -93,17 +94,17 @@ def update_observation_statistics(
     loss.sync_average_buffers()
 
 
-def make_loss(cfg: DictConfig, actor, value, advantage) -> ACERLoss:
-    """The ACER loss with the options of ``cfg.algo``."""
-    algo = cfg.algo
+def make_loss(actor, value, advantage, **args: Any) -> ACERLoss:
+    """The ACER loss with :class:`ACER`'s arguments of the same names (``gamma``, ``lmbda``,
+    ``truncation``, ``delta``, ``entropy_coeff``, ``sdn_samples``, ``use_opc``)."""
     names = ("gamma", "lmbda", "truncation", "delta", "entropy_coeff")
     return ACERLoss(
         actor,
         value,
         advantage,
-        num_samples=int(algo.sdn_samples),
-        use_opc=bool(algo.use_opc),
-        **{key: float(algo[key]) for key in names},
+        num_samples=int(args["sdn_samples"]),
+        use_opc=bool(args["use_opc"]),
+        **{key: float(args[key]) for key in names},
     )
 
 
@@ -310,69 +311,107 @@ class ACER(Algorithm):
     # and extra threads compete with the collector workers for the cores (benchmarks/RESULTS.md).
     threads: ClassVar[int | None] = 1
 
-    @staticmethod
-    def validate(cfg: DictConfig) -> None:
-        if checks.get(cfg, "dist.name") == "beta_mixture":
+    name: ClassVar[str] = "acer"
+    ARGS: ClassVar[dict[str, checks.Check]] = {
+        "num_workers": checks.workers,
+        "segment_length": checks.integer(1),
+        "segments_per_update": checks.integer(1),
+        "buffer_frames": checks.integer(1),
+        "replay_start_frames": checks.integer(0),
+        "replay_ratio": checks.number(0.0, open_low=False),
+        "lr": checks.number(0.0),
+        "gamma": checks.number(0.0, 1.0),
+        "lmbda": checks.number(0.0, 1.0, open_low=False),
+        "truncation": checks.number(0.0),
+        "delta": checks.number(0.0),
+        "sdn_samples": checks.integer(1),
+        "average_decay": checks.number(0.0, 1.0, open_low=False),
+        "entropy_coeff": checks.number(0.0, open_low=False),
+        "use_opc": checks.boolean,
+        "max_grad_norm": checks.number(0.0),
+        "hidden": checks.sizes,
+        "compile": checks.boolean,
+        "learners": checks.integer(1),
+        "checkpoint_replay_mb": checks.number(0.0, open_low=False),
+    }
+
+    @classmethod
+    def check_setting(cls, dist: str, env_id: str) -> None:
+        if dist == "beta_mixture":
             raise ConfigError(
                 "algo=acer with dist=beta_mixture: ACER's trust region works on the gradients of "
                 "the exact KL with respect to the distribution statistics, and a Beta mixture has "
                 "only a bound on its KL; allowed with dist=beta_mixture: algo=ac, algo=trpo"
             )
-        checks.workers(cfg)
-        checks.number(cfg, "algo.gamma", 0.0, 1.0)
-        checks.number(cfg, "algo.lmbda", 0.0, 1.0, open_low=False)
-        checks.number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
-        checks.number(cfg, "replay_ratio", 0.0, open_low=False)
-        for key in ("segment_length", "segments_per_update", "buffer_frames", "sdn_samples"):
-            checks.integer(cfg, f"algo.{key}", 1)
-        checks.integer(cfg, "algo.replay_start_frames", 0)
-        for key in ("lr", "truncation", "delta", "max_grad_norm"):
-            checks.number(cfg, f"algo.{key}", 0.0)
-        checks.number(cfg, "algo.average_decay", 0.0, 1.0, open_low=False)
-        checks.boolean(cfg, "algo.use_opc")
-        checks.boolean(cfg, "algo.compile")
-        checks.integer(cfg, "algo.learners", 1)
 
-    def __init__(self, cfg: DictConfig, device: torch.device) -> None:
-        super().__init__(cfg, device)
-        algo = cfg.algo
-        self.learners = int(algo.get("learners", 1))
-        # learners > 1: each learner process steps its own algo.envs_per_worker copies
-        workers = 1 if self.learners > 1 else num_workers(algo.num_workers)
-        n_envs = workers * int(algo.envs_per_worker)
-        self.seg_len = int(algo.segment_length)
+    def __init__(
+        self,
+        env,
+        *,
+        num_workers: int | str = "auto",
+        segment_length: int = 50,
+        segments_per_update: int = 1,
+        buffer_frames: int = 100000,
+        replay_start_frames: int = 10000,
+        replay_ratio: float = 4.0,
+        lr: float = 3e-4,
+        gamma: float = 0.995,
+        lmbda: float = 1.0,
+        truncation: float = 10.0,
+        delta: float = 1.0,
+        sdn_samples: int = 5,
+        average_decay: float = 0.995,
+        entropy_coeff: float = 0.001,
+        use_opc: bool = True,
+        max_grad_norm: float = 40.0,
+        hidden: Sequence[int] = (64, 64),
+        compile: bool = False,
+        learners: int = 1,
+        checkpoint_replay_mb: float = 256.0,
+        **common: Any,
+    ) -> None:
+        args = self.check_args(**own_args(locals()))
+        super().__init__(env, args, **common)
+        device = self.device
+        self.learners = args["learners"]
+        # learners > 1: each learner process steps its own env.envs copies
+        self.workers = 1 if self.learners > 1 else num_workers_of(args["num_workers"])
+        n_envs = self.workers * self.env.envs
+        self.seg_len = args["segment_length"]
         self.frames_per_batch = n_envs * self.seg_len
-        self.per_update = min(int(algo.segments_per_update), n_envs)
-        self.replay_ratio = float(cfg.replay_ratio)
+        self.per_update = min(args["segments_per_update"], n_envs)
+        self.replay_ratio = args["replay_ratio"]
         # replay_start_frames and buffer_frames count the frames of all learners: with N > 1
         # each learner's own replay starts at, and holds, 1/N of them (as one learner would)
-        self.replay_start = math.ceil(int(algo.replay_start_frames) / self.learners)
-        self.max_grad_norm = float(algo.max_grad_norm)
-        probe = make_env(cfg.env, num_envs=1, seed=int(cfg.seed))
-        self.action_spec = probe.action_spec_unbatched
+        self.replay_start = math.ceil(args["replay_start_frames"] / self.learners)
+        self.max_grad_norm = args["max_grad_norm"]
+        self.replay_mb = args["checkpoint_replay_mb"]
+        observation_spec, self.action_spec = task_specs(env)
         self.actor, value, advantage, self.norm = build(
-            cfg, probe.observation_spec, self.action_spec
+            observation_spec,
+            self.action_spec,
+            hidden=args["hidden"],
+            **self.policy,
         )
-        probe.close()
         for module in (self.actor, value, advantage):  # before the loss, which holds their tensors
             module.to(device)
-        self.loss = make_loss(cfg, self.actor, value, advantage)
-        self.optim = make_optimizer(self.loss, float(algo.lr))
+        self.loss = make_loss(self.actor, value, advantage, **args)
+        self.optim = make_optimizer(self.loss, args["lr"])
         self.optimizers = {"optim": self.optim}
         self.step = ACERUpdate(
             self.loss,
             self.optim,
-            AverageUpdate(self.loss, eps=float(algo.average_decay)),
+            AverageUpdate(self.loss, eps=args["average_decay"]),
             max_grad_norm=self.max_grad_norm,
             check=self.check_finite,  # names this iteration and the last checkpoint
-            compile=bool(algo.get("compile", False)),
+            compile=args["compile"],
         )
-        capacity = max(n_envs, int(algo.buffer_frames) // (self.seg_len * self.learners))
+        capacity = max(n_envs, args["buffer_frames"] // (self.seg_len * self.learners))
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(capacity, device=device), batch_size=self.per_update
         )
         self.updates = 0
-        self._replay_noted = False  # the buffer outgrew checkpoint.replay_mb (said once)
+        self._replay_noted = False  # the buffer outgrew checkpoint_replay_mb (said once)
         self._learner_states: list | None = None  # learners > 1: from a checkpoint, for each
 
     def make_collector(self, total_frames: int, seed: int):
@@ -388,7 +427,7 @@ class ACER(Algorithm):
         (:class:`ACERUpdate`)."""
         return {f"acer/{k}": v for k, v in self.step(segments).items()}
 
-    def learn(self, batch) -> list[Metrics]:
+    def learn_batch(self, batch) -> list[Metrics]:
         """Store a collected batch ``[..., time]`` of segments and learn from it: each
         on-policy update, then its Poisson(r) replays, then the observation statistics."""
         batch = batch.reshape(-1, batch.shape[-1])  # [envs, time]: one segment per copy
@@ -410,13 +449,13 @@ class ACER(Algorithm):
             infos, updates = self.collector.metrics
             self.updates += updates
             return infos
-        infos = self.learn(batch)
+        infos = self.learn_batch(batch)
         self.collector.update_policy_weights_()
         return infos
 
     def replay_state(self) -> dict | None:
         """The replay buffer's state while it fits ``checkpoint.replay_mb``, else None."""
-        limit = float(self.cfg.checkpoint.replay_mb) * 2**20
+        limit = self.replay_mb * 2**20
         size = replay_bytes(self.buffer)
         if 0 < size <= limit:
             return self.buffer.state_dict()
@@ -424,7 +463,7 @@ class ACER(Algorithm):
             self._replay_noted = True
             print(
                 f"beta-rl: the replay buffer ({size / 2**20:.0f} MB) exceeds "
-                f"checkpoint.replay_mb={self.cfg.checkpoint.replay_mb}: checkpoints from now on "
+                f"checkpoint.replay_mb={self.replay_mb:g}: checkpoints from now on "
                 "hold no replay (a resumed run refills it)",
                 file=sys.stderr,
             )
@@ -495,10 +534,10 @@ class ACER(Algorithm):
                 set_rng_state(saved["rng"])
                 self.updates, batches = saved["updates"], saved["batches"]
             collector = common.make_collector(
-                self.cfg.env,
+                self.env,
                 self.actor,
                 workers=1,
-                envs_per_worker=int(self.cfg.algo.envs_per_worker),
+                envs_per_worker=self.env.envs,
                 frames_per_batch=self.frames_per_batch,
                 total_frames=-1,
                 seed=seed + 100 * index,
@@ -506,7 +545,7 @@ class ACER(Algorithm):
             stream = iter(collector)
             keep = [
                 "action",
-                *param_keys(self.cfg.dist.name),
+                *param_keys(self.dist),
                 ("next", "done"),
                 ("next", "episode_reward"),
                 ("next", "step_count"),
@@ -537,7 +576,7 @@ class ACER(Algorithm):
                     continue
                 batch = next(stream)
                 before = self.updates
-                infos = self.learn(batch)
+                infos = self.learn_batch(batch)
                 batches += 1
                 # as bytes of plain tensors, as the states: no tensor (and no file descriptor)
                 # crosses the queue, and what arrives loads with weights_only=True

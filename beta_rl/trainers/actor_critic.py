@@ -12,42 +12,48 @@ estimator over more states, which lowers its variance and amortizes the per-call
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar
 
 import torch
-from omegaconf import DictConfig
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.modules import ValueOperator
 
-from beta_rl.envs import make_env, observation_samples
+from beta_rl import checks
+from beta_rl.envs import observation_samples
 from beta_rl.envs.offroad import GYM_ID as OFFROAD_ID
 from beta_rl.errors import ConfigError
 from beta_rl.models import RBFFeatures, linear_readout
 from beta_rl.objectives import ActorCriticLoss
-from beta_rl.policies import head_size
-from beta_rl.trainers import checks
-from beta_rl.trainers.common import actor_from_config
-from beta_rl.trainers.loop import Algorithm, Metrics
+from beta_rl.policies import head_size, make_actor
+from beta_rl.trainers.loop import Algorithm, Metrics, own_args
 
 __all__ = ["ActorCritic", "build"]
 
 
-def build(cfg: DictConfig, action_spec, obs_samples: torch.Tensor):
-    """The RBF-linear actor and critic of §4.1 (features → one linear layer each)."""
-    algo = cfg.algo
+def build(
+    action_spec,
+    obs_samples: torch.Tensor,
+    *,
+    dist: str = "beta",
+    dist_options: Mapping[str, Any] | None = None,
+    bandwidths: Sequence[float] = (5.0, 2.0, 1.0, 0.5),
+    components: int = 100,
+    seed: int = 0,
+):
+    """The RBF-linear actor and critic of §4.1 (features → one linear layer each), the features
+    standardized on ``obs_samples``."""
+    dist_options = dict(dist_options or {})
     features = RBFFeatures.from_samples(
-        obs_samples,
-        bandwidths=list(algo.rbf.bandwidths),
-        components=int(algo.rbf.components),
-        seed=int(cfg.seed),
+        obs_samples, bandwidths=list(bandwidths), components=int(components), seed=int(seed)
     )
-    action_dim = action_spec.shape[-1]
-    actor = actor_from_config(
-        cfg.dist,
-        nn.Sequential(
-            features, linear_readout(features.out_features, head_size(cfg.dist, action_dim))
-        ),
+    outputs = head_size(dist, action_spec.shape[-1], dist_options)
+    actor = make_actor(
+        nn.Sequential(features, linear_readout(features.out_features, outputs)),
         action_spec,
+        dist,
+        **dist_options,
     )
     critic = ValueOperator(
         nn.Sequential(copy.deepcopy(features), linear_readout(features.out_features, 1)),
@@ -57,60 +63,94 @@ def build(cfg: DictConfig, action_spec, obs_samples: torch.Tensor):
 
 
 class ActorCritic(Algorithm):
-    """§4.1's actor-critic: one SGD step of actor and critic per step of the ``num_envs`` copies."""
+    """§4.1's actor-critic: one SGD step of actor and critic per step of the task's copies
+    (the ``envs`` of ``env``; 1: the fully online actor-critic).
 
-    @staticmethod
-    def check_env(cfg: DictConfig, env) -> None:
-        """None: the RBF features take any state vector; ``model`` is not used."""
+    Args:
+        env: the task; ``**common``: ``dist``, ``dist_options``, ``seed`` and ``device``, as
+            every algorithm's (:class:`~beta_rl.trainers.loop.Algorithm`); ``model`` is not
+            used: the RBF features take any state vector.
+        gamma: the discount.
+        entropy_coeff: the entropy bonus's weight.
+        lr_actor: SGD's learning rate for the actor.
+        lr_critic: SGD's learning rate for the critic (semi-gradient TD(0)).
+        max_grad_norm: the gradient-norm clip, actor and critic apart.
+        normalize_advantage: divide the actor's TD error by its running RMS (not in §4.1).
+        rbf_components: RBF features per bandwidth.
+        rbf_bandwidths: the RBF γ values.
+        rbf_samples: observations that standardize the state.
+    """
 
-    @staticmethod
-    def validate(cfg: DictConfig) -> None:
-        if checks.get(cfg, "env.id") == OFFROAD_ID:
+    uses_model: ClassVar[bool] = False
+    name: ClassVar[str] = "ac"
+    ARGS: ClassVar[dict[str, checks.Check]] = {
+        "gamma": checks.number(0.0, 1.0),
+        "entropy_coeff": checks.number(0.0, open_low=False),
+        "lr_actor": checks.number(0.0),
+        "lr_critic": checks.number(0.0),
+        "max_grad_norm": checks.number(0.0),
+        "normalize_advantage": checks.boolean,
+        "rbf_components": checks.integer(1),
+        "rbf_bandwidths": checks.positive_numbers,
+        "rbf_samples": checks.integer(2),
+    }
+
+    @classmethod
+    def check_setting(cls, dist: str, env_id: str) -> None:
+        if env_id == OFFROAD_ID:
             raise ConfigError(
                 "algo=ac with env=atv: the §4.1 actor-critic uses RBF features of a state vector "
                 "and cannot read the local map; allowed with env=atv: algo=trpo, algo=acer"
             )
-        checks.integer(cfg, "algo.num_envs", 1)
-        checks.number(cfg, "algo.gamma", 0.0, 1.0)
-        checks.number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
-        checks.number(cfg, "algo.lr_actor", 0.0)
-        checks.number(cfg, "algo.lr_critic", 0.0)
-        checks.number(cfg, "algo.max_grad_norm", 0.0)
-        checks.boolean(cfg, "algo.normalize_advantage")
-        checks.integer(cfg, "algo.rbf.components", 1)
-        checks.integer(cfg, "algo.rbf.samples", 2)
-        bandwidths = checks.get(cfg, "algo.rbf.bandwidths")
-        if not bandwidths or any(
-            isinstance(b, bool) or not isinstance(b, (int, float)) or b <= 0 for b in bandwidths
-        ):
-            raise ConfigError(f"algo.rbf.bandwidths={list(bandwidths)}: must be positive numbers")
 
-    def __init__(self, cfg: DictConfig, device: torch.device) -> None:
-        super().__init__(cfg, device)
-        algo = cfg.algo
-        self.frames_per_batch = int(algo.num_envs)
-        self.env = make_env(cfg.env, num_envs=self.frames_per_batch, seed=int(cfg.seed))
-        self.action_spec = self.env.action_spec_unbatched
-        obs = observation_samples(self.env, int(algo.rbf.samples), int(cfg.seed))
-        actor, critic = build(cfg, self.action_spec, obs)
-        self.actor, critic = actor.to(device), critic.to(device)
+    def __init__(
+        self,
+        env,
+        *,
+        gamma: float = 0.995,
+        entropy_coeff: float = 0.001,
+        lr_actor: float = 0.1,
+        lr_critic: float = 1.0,
+        max_grad_norm: float = 10.0,
+        normalize_advantage: bool = False,
+        rbf_components: int = 100,
+        rbf_bandwidths: Sequence[float] = (5.0, 2.0, 1.0, 0.5),
+        rbf_samples: int = 10000,
+        **common: Any,
+    ) -> None:
+        args = self.check_args(**own_args(locals()))
+        super().__init__(env, args, **common)
+        self.frames_per_batch = self.env.envs
+        self.collect_env = self.env(self.frames_per_batch, self.seed)
+        self.action_spec = self.collect_env.action_spec_unbatched
+        obs = observation_samples(self.collect_env, args["rbf_samples"], self.seed)
+        actor, critic = build(
+            self.action_spec,
+            obs,
+            dist=self.dist,
+            dist_options=self.dist_options,
+            bandwidths=args["rbf_bandwidths"],
+            components=args["rbf_components"],
+            seed=self.seed,
+        )
+        self.actor, critic = actor.to(self.device), critic.to(self.device)
         self.loss = ActorCriticLoss(
             self.actor,
             critic,
-            gamma=float(algo.gamma),
-            entropy_coeff=float(algo.entropy_coeff),
-            normalize_advantage=bool(algo.normalize_advantage),
+            gamma=args["gamma"],
+            entropy_coeff=args["entropy_coeff"],
+            normalize_advantage=args["normalize_advantage"],
         )
         # Plain SGD, as in the classical linear actor-critic: a step on V(s) is proportional to
         # the TD error, so the semi-gradient TD(0) critic settles on values of any scale, and the
         # actor's step shrinks with the critic's error. Adam's per-weight normalised steps kept
         # the TD errors about 10x larger on Pendulum and drove the policy into a bound.
         self.params = {"actor": list(self.actor.parameters()), "critic": list(critic.parameters())}
-        self.max_grad_norm = float(algo.max_grad_norm)
+        self.max_grad_norm = args["max_grad_norm"]
         self.optim = torch.optim.SGD(
             [
-                {"params": self.params["actor"], "lr": float(algo.lr_actor)},
-                {"params": self.params["critic"], "lr": float(algo.lr_critic)},
+                {"params": self.params["actor"], "lr": args["lr_actor"]},
+                {"params": self.params["critic"], "lr": args["lr_critic"]},
             ]
         )
         self.optimizers = {"optim": self.optim}
@@ -118,7 +158,7 @@ class ActorCritic(Algorithm):
     def make_collector(self, total_frames: int, seed: int) -> Collector:
         """A collector in this process over the copies built (and seeded) in ``__init__``."""
         return Collector(
-            self.env,
+            self.collect_env,
             self.actor,
             frames_per_batch=self.frames_per_batch,
             total_frames=total_frames,
@@ -150,4 +190,4 @@ class ActorCritic(Algorithm):
         }
 
     def close(self) -> None:
-        self.env.close()
+        self.collect_env.close()

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import sys
 import threading
 import warnings
+from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
@@ -18,7 +20,6 @@ import gymnasium as gym
 import imageio.v2 as imageio
 import numpy as np
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
@@ -26,7 +27,7 @@ from torchrl.modules import ValueOperator
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
-from beta_rl.envs import env_kwargs, make_env
+from beta_rl.envs import EnvFactory
 from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 from beta_rl.models import Networks
 from beta_rl.policies import head_size, make_actor, policy_family
@@ -35,7 +36,6 @@ from beta_rl.threads import available_cores
 __all__ = [
     "GracefulStop",
     "Progress",
-    "actor_from_config",
     "check_rendering",
     "diverged",
     "ensure_finite",
@@ -45,8 +45,11 @@ __all__ = [
     "make_collector",
     "make_eval_env",
     "num_workers",
+    "on_policy_batch",
     "policy_metrics",
     "record_video",
+    "resolve_device",
+    "task_specs",
 ]
 
 
@@ -152,8 +155,8 @@ def _signals_blocked():
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def _worker_env(env_cfg: DictConfig, num_envs: int, seed: int, learner: int) -> EnvBase:
-    """:func:`~beta_rl.envs.make_env` for a collector worker process, which ignores SIGINT,
+def _worker_env(factory: EnvFactory, num_envs: int, seed: int, learner: int) -> EnvBase:
+    """``num_envs`` copies of the task for a collector worker process, which ignores SIGINT,
     SIGTERM and SLURM's ``--signal`` (:func:`_worker_signals`): Ctrl-C reaches the whole process
     group and SLURM signals every process of the job step, but the learner decides the stop and
     shuts the workers down (a worker that died first would take the learner down with it).
@@ -163,7 +166,7 @@ def _worker_env(env_cfg: DictConfig, num_envs: int, seed: int, learner: int) -> 
         for signum in ignored:
             signal.signal(signum, signal.SIG_IGN)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, ignored)  # ignored now, not pending
-    return make_env(env_cfg, num_envs, seed)
+    return factory(num_envs, seed)
 
 
 class Progress:
@@ -196,53 +199,50 @@ class Progress:
         self._bar.close()
 
 
-def actor_from_config(
-    dist_cfg: DictConfig, network: torch.nn.Module, action_spec, in_keys: list[str] | None = None
-):
-    """:func:`~beta_rl.policies.make_actor` with the options of a ``dist`` config group that its
-    family reads (an option the group leaves out keeps ``make_actor``'s default)."""
-    options = policy_family(dist_cfg.name).options
-    return make_actor(
-        network,
-        action_spec,
-        dist_cfg.name,
-        in_keys=in_keys,
-        **{key: dist_cfg[key] for key in options if key in dist_cfg},
-    )
+def on_policy_batch(frames_per_batch: int, copies: int) -> int:
+    """``frames_per_batch`` rounded up to whole time steps of every copy of the task."""
+    return math.ceil(int(frames_per_batch) / copies) * copies
 
 
-def on_policy_batch(algo: DictConfig) -> int:
-    """``algo.frames_per_batch`` rounded up to whole time steps of every copy
-    (``num_workers × envs_per_worker``)."""
-    copies = num_workers(algo.num_workers) * int(algo.envs_per_worker)
-    return math.ceil(int(algo.frames_per_batch) / copies) * copies
-
-
-def task_specs(cfg: DictConfig):
-    """The observation spec and the unbatched action spec of the task, from one copy."""
-    probe = make_env(cfg.env, num_envs=1, seed=int(cfg.seed))
+def task_specs(env):
+    """The observation spec and the unbatched action spec of the task: ``env``'s own, or for an
+    :class:`~beta_rl.envs.EnvFactory` those of one copy it builds."""
+    if isinstance(env, EnvBase):
+        return env.observation_spec, env.action_spec_unbatched
+    probe = env(1)
     try:
         return probe.observation_spec, probe.action_spec_unbatched
     finally:
         probe.close()
 
 
-def mlp_actor_critic(cfg: DictConfig, observation_spec, action_spec):
-    """TRPO's and ACER's actor and value network: observation encoders (``model``) sharing one
-    ``RunningNorm``, then tanh MLPs of ``algo.hidden`` (the policy's last layer scaled by 0.01, so
-    that it starts near its zero-output distribution).
+def mlp_actor_critic(
+    observation_spec,
+    action_spec,
+    *,
+    dist: str,
+    dist_options: Mapping[str, Any],
+    model: str,
+    model_options: Mapping[str, Any],
+    hidden: Sequence[int],
+):
+    """TRPO's, ACER's and PPO's actor and value network: observation encoders (``model``)
+    sharing one ``RunningNorm``, then tanh MLPs of ``hidden`` units (the policy's last layer
+    scaled by 0.01, so that it starts near its zero-output distribution).
 
     Returns:
         The :class:`~beta_rl.models.Networks` (for more networks and its ``norm``), the actor and
         the value operator.
     """
-    hidden = list(cfg.algo.hidden)
-    nets = Networks(cfg.model, observation_spec)
-    actor = actor_from_config(
-        cfg.dist,
-        nets.trunk(head_size(cfg.dist, action_spec.shape[-1]), hidden, out_scale=0.01),
+    hidden = list(hidden)
+    nets = Networks(observation_spec, model, model_options)
+    outputs = head_size(dist, action_spec.shape[-1], dist_options)
+    actor = make_actor(
+        nets.trunk(outputs, hidden, out_scale=0.01),
         action_spec,
-        nets.in_keys,
+        dist,
+        in_keys=nets.in_keys,
+        **dist_options,
     )
     value = ValueOperator(nets.trunk(1, hidden), in_keys=nets.in_keys)
     return nets, actor, value
@@ -282,6 +282,24 @@ def diverged(what: str, iteration: int, checkpoint: Path | None = None) -> Train
     )
 
 
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
+
+
+def resolve_device(name: str | torch.device) -> torch.device:
+    """``auto`` → CUDA when available, else CPU; an explicit device must exist."""
+    if isinstance(name, torch.device):
+        return name
+    if not isinstance(name, str) or not _DEVICE.match(name):
+        raise ConfigError(f"device={name}; allowed: auto, cpu, cuda, cuda:N, mps")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device={name}: CUDA is not available here; allowed: auto, cpu")
+    if name == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError("device=mps: MPS is not available here; allowed: auto, cpu")
+    return torch.device(name)
+
+
 def num_workers(value: int | str) -> int:
     """``algo.num_workers``: an integer, or ``auto`` for one collector process per CPU core this
     job may use: a SLURM job's ``cpus_per_task``, else the cores of this process's affinity
@@ -290,7 +308,7 @@ def num_workers(value: int | str) -> int:
 
 
 def make_collector(
-    env_cfg: DictConfig,
+    factory: EnvFactory,
     policy,
     *,
     workers: int,
@@ -311,7 +329,7 @@ def make_collector(
     """
     learner = os.getpid()
     factories = [
-        partial(_worker_env, env_cfg, envs_per_worker, seed + 1000 * (w + 1), learner)
+        partial(_worker_env, factory, envs_per_worker, seed + 1000 * (w + 1), learner)
         for w in range(workers)
     ]
     common = dict(
@@ -360,11 +378,11 @@ def policy_metrics(
     return metrics
 
 
-def make_eval_env(env_cfg: DictConfig, episodes: int, seed: int) -> EnvBase:
+def make_eval_env(factory: EnvFactory, episodes: int, seed: int) -> EnvBase:
     """The evaluation env: ``episodes`` copies of the task, with the step ``info`` entry of its
-    forward velocity (``env.forward_velocity``, e.g. MuJoCo's ``x_velocity``) where it has one."""
-    velocity = env_cfg.get("forward_velocity")
-    return make_env(env_cfg, num_envs=episodes, seed=seed, info_keys=[velocity] if velocity else [])
+    forward velocity (``factory.forward_velocity``, e.g. MuJoCo's ``x_velocity``) if it has one."""
+    velocity = factory.forward_velocity
+    return factory(episodes, seed, info_keys=[velocity] if velocity else [])
 
 
 @torch.no_grad()
@@ -409,36 +427,36 @@ def evaluate(env: EnvBase, actor, max_steps: int) -> dict[str, float]:
     return metrics
 
 
-def _render_env(env_cfg: DictConfig) -> gym.Env:
-    return gym.make(env_cfg.id, render_mode="rgb_array", **env_kwargs(env_cfg))
+def _render_env(factory: EnvFactory) -> gym.Env:
+    return gym.make(factory.id, render_mode="rgb_array", **factory.kwargs)
 
 
-def check_rendering(env_cfg: DictConfig) -> None:
+def check_rendering(factory: EnvFactory) -> None:
     """Fail at the start of a run, not its end, when ``eval.video=true`` cannot render here."""
     try:
         with warnings.catch_warnings():  # GLFW warns before it fails; the error below says it all
             warnings.simplefilter("ignore")
-            env = _render_env(env_cfg)
+            env = _render_env(factory)
             env.reset(seed=0)
             frame = env.render()
             env.close()
     except Exception as err:  # GL/EGL/OSMesa failures come in many types
         raise ConfigError(
-            f"eval.video=true: env.id={env_cfg.id} cannot render here ({type(err).__name__}: "
+            f"eval.video=true: env.id={factory.id} cannot render here ({type(err).__name__}: "
             f"{str(err).splitlines()[0] if str(err) else ''}); MuJoCo needs MUJOCO_GL=egl or "
             "MUJOCO_GL=osmesa with the matching library installed, or set eval.video=false"
         ) from None
     if frame is None:
-        raise ConfigError(f"eval.video=true: env.id={env_cfg.id} rendered no frame")
+        raise ConfigError(f"eval.video=true: env.id={factory.id} rendered no frame")
 
 
 @torch.no_grad()
 def record_video(
-    env_cfg: DictConfig, actor, path: Path, max_steps: int, seed: int, every: int = 2, fps: int = 25
+    factory: EnvFactory, actor, path: Path, max_steps: int, seed: int, every: int = 2, fps: int = 25
 ) -> Path:
     """Run one deterministic episode (mean action, clipped to the bounds) and save it as a GIF
     (every ``every``-th frame)."""
-    env = _render_env(env_cfg)
+    env = _render_env(factory)
     low, high = env.action_space.low, env.action_space.high
     obs, _ = env.reset(seed=seed)
     frames = [env.render()]

@@ -37,10 +37,9 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule, TensorDictSequential
 from torch import nn
@@ -50,11 +49,9 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.utils import _clip_value_loss, distance_loss
 from torchrl.objectives.value import GAE
 
+from beta_rl import checks
 from beta_rl.distributions import policy_entropy, policy_kl
-from beta_rl.errors import ConfigError
-from beta_rl.trainers import checks
-from beta_rl.trainers.common import mlp_actor_critic, on_policy_batch, task_specs
-from beta_rl.trainers.loop import Algorithm, Metrics
+from beta_rl.trainers.loop import Algorithm, Metrics, own_args
 
 __all__ = ["PPO", "MinibatchStep", "explained_variance"]
 
@@ -278,60 +275,105 @@ class MinibatchStep:
 
 
 class PPO(Algorithm):
-    """Clipped PPO: several epochs of minibatch Adam on each collected batch."""
+    """Clipped PPO: several epochs of minibatch Adam on each collected batch.
+
+    Args:
+        env: the task; ``**common``: ``dist``, ``dist_options``, ``model``, ``model_options``,
+            ``seed`` and ``device``, as every algorithm's (:class:`~beta_rl.trainers.loop.Algorithm`).
+        num_workers: collector processes (``auto``: one per available core); 1: the collector
+            runs in this process.
+        frames_per_batch: frames of one collected batch (rounded up to whole steps of every
+            copy; CleanRL's ``num_steps``, SB3's ``n_steps``).
+        epochs: passes over each batch.
+        minibatch_size: samples of one Adam step.
+        lr: Adam's learning rate, over policy and value.
+        anneal_lr: decay ``lr`` linearly to 0 over the frame budget.
+        gamma: the discount.
+        lmbda: GAE's λ.
+        clip_epsilon: ε of the clipped probability ratio.
+        normalize_advantage: standardize the advantage per minibatch.
+        entropy_coeff: the entropy bonus's weight.
+        critic_coeff: the value loss's weight.
+        loss_critic_type: ``l2``, ``smooth_l1`` or ``l1``.
+        clip_value: clip V to ± this around its value at collection; ``None``: no clipping.
+        max_grad_norm: the bound on the global gradient norm.
+        hidden: the tanh MLPs' hidden layer sizes (policy and value).
+        compile: ``torch.compile`` the minibatch step (:class:`MinibatchStep`).
+    """
 
     # Minibatches of 64 samples: extra intra-op threads only add overhead and compete with the
     # collector (as for ACER, benchmarks/RESULTS.md).
     threads: ClassVar[int | None] = 1
+    name: ClassVar[str] = "ppo"
+    ARGS: ClassVar[dict[str, checks.Check]] = {
+        "num_workers": checks.workers,
+        "frames_per_batch": checks.integer(1),
+        "epochs": checks.integer(1),
+        "minibatch_size": checks.integer(1),
+        "lr": checks.number(0.0),
+        "anneal_lr": checks.boolean,
+        "gamma": checks.number(0.0, 1.0),
+        "lmbda": checks.number(0.0, 1.0, open_low=False),
+        "clip_epsilon": checks.number(0.0),
+        "normalize_advantage": checks.boolean,
+        "entropy_coeff": checks.number(0.0, open_low=False),
+        "critic_coeff": checks.number(0.0),
+        "loss_critic_type": checks.choice("l2", "smooth_l1", "l1"),
+        "clip_value": checks.optional(checks.number(0.0)),
+        "max_grad_norm": checks.number(0.0),
+        "hidden": checks.sizes,
+        "compile": checks.boolean,
+    }
 
-    @staticmethod
-    def validate(cfg: DictConfig) -> None:
-        checks.workers(cfg)
-        checks.number(cfg, "algo.gamma", 0.0, 1.0)
-        checks.number(cfg, "algo.lmbda", 0.0, 1.0, open_low=False)
-        for key in ("frames_per_batch", "epochs", "minibatch_size"):
-            checks.integer(cfg, f"algo.{key}", 1)
-        for key in ("lr", "clip_epsilon", "critic_coeff", "max_grad_norm"):
-            checks.number(cfg, f"algo.{key}", 0.0)
-        checks.number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
-        for key in ("anneal_lr", "normalize_advantage", "compile"):
-            checks.boolean(cfg, f"algo.{key}")
-        if checks.get(cfg, "algo.clip_value") is not None:
-            checks.number(cfg, "algo.clip_value", 0.0)
-        if checks.get(cfg, "algo.loss_critic_type") not in ("l2", "smooth_l1", "l1"):
-            raise ConfigError(
-                f"algo.loss_critic_type={cfg.algo.loss_critic_type}; allowed: l2, smooth_l1, l1"
-            )
-
-    def __init__(self, cfg: DictConfig, device: torch.device) -> None:
-        super().__init__(cfg, device)
-        algo = cfg.algo
-        self.frames_per_batch = on_policy_batch(algo)
-        observation_spec, self.action_spec = task_specs(cfg)
-        nets, self.actor, critic = mlp_actor_critic(cfg, observation_spec, self.action_spec)
-        self.norm = nets.norm
+    def __init__(
+        self,
+        env,
+        *,
+        num_workers: int | str = 1,
+        frames_per_batch: int = 2048,
+        epochs: int = 10,
+        minibatch_size: int = 64,
+        lr: float = 3e-4,
+        anneal_lr: bool = True,
+        gamma: float = 0.99,
+        lmbda: float = 0.95,
+        clip_epsilon: float = 0.2,
+        normalize_advantage: bool = True,
+        entropy_coeff: float = 0.0,
+        critic_coeff: float = 0.5,
+        loss_critic_type: str = "l2",
+        clip_value: float | None = None,
+        max_grad_norm: float = 0.5,
+        hidden: Sequence[int] = (64, 64),
+        compile: bool = True,
+        **common: Any,
+    ) -> None:
+        args = self.check_args(**own_args(locals()))
+        super().__init__(env, args, **common)
+        device = self.device
+        critic = self._on_policy_networks(env)
         self.gae = GAE(
-            gamma=float(algo.gamma),
-            lmbda=float(algo.lmbda),
+            gamma=args["gamma"],
+            lmbda=args["lmbda"],
             value_network=critic,
             average_gae=False,  # ClipPPOLoss standardizes per minibatch (normalize_advantage)
         )
         self.loss = ClipPPOLoss(
             self.actor,
             critic,
-            clip_epsilon=float(algo.clip_epsilon),
+            clip_epsilon=args["clip_epsilon"],
             entropy_bonus=True,  # always computed, for the log; weighted by entropy_coeff
-            entropy_coeff=float(algo.entropy_coeff),
-            critic_coeff=float(algo.critic_coeff),
-            loss_critic_type=str(algo.loss_critic_type),
-            normalize_advantage=bool(algo.normalize_advantage),
-            clip_value=None if algo.clip_value is None else float(algo.clip_value),
+            entropy_coeff=args["entropy_coeff"],
+            critic_coeff=args["critic_coeff"],
+            loss_critic_type=args["loss_critic_type"],
+            normalize_advantage=args["normalize_advantage"],
+            clip_value=args["clip_value"],
             log_explained_variance=False,  # measured once per batch, below
         ).to(device)
         self.step = MinibatchStep(
-            self.loss, max_grad_norm=float(algo.max_grad_norm), compile=bool(algo.compile)
+            self.loss, max_grad_norm=args["max_grad_norm"], compile=args["compile"]
         )
-        self.lr = float(algo.lr)
+        self.lr = args["lr"]
         # One Adam over the policy and the value network (CleanRL, SB3), like ACER's `lr`: the
         # same tensors as the loss's parameters, in the step's order (it sets their .grad).
         self.optim = torch.optim.Adam(self.step.params, lr=self.lr, eps=1e-5, fused=True)
@@ -339,13 +381,12 @@ class PPO(Algorithm):
 
     def _learning_rate(self) -> float:
         """``lr``, or with ``anneal_lr`` its linear decay to 0 over the run (CleanRL)."""
-        if not self.cfg.algo.anneal_lr:
+        if not self.args["anneal_lr"]:
             return self.lr
-        iterations = max(1, math.ceil(int(self.cfg.total_frames) / self.frames_per_batch))
+        iterations = max(1, math.ceil(int(self.total_frames) / self.frames_per_batch))
         return self.lr * max(0.0, 1.0 - (self.iteration - 1) / iterations)
 
     def update(self, batch: TensorDictBase) -> Metrics:
-        algo = self.cfg.algo
         batch = batch.reshape(-1, batch.shape[-1]).to(self.device)  # [envs, time]
         with torch.no_grad():
             self.gae(batch)  # advantage, value_target and state_value, with the critic as it was
@@ -356,10 +397,10 @@ class PPO(Algorithm):
         for group in self.optim.param_groups:
             group["lr"] = lr
         data = self.step.tensors(flat)  # plain tensors: one gather per epoch, then views
-        n, size = flat.numel(), int(algo.minibatch_size)
+        n, size = flat.numel(), self.args["minibatch_size"]
         sums = torch.zeros(len(METRICS), device=self.device)
         steps = 0
-        for _ in range(int(algo.epochs)):
+        for _ in range(self.args["epochs"]):
             shuffled = MinibatchStep.rows(data, torch.randperm(n, device=self.device))
             for start in range(0, n, size):
                 grads, metrics = self.step(MinibatchStep.rows(shuffled, slice(start, start + size)))

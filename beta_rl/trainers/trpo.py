@@ -9,60 +9,94 @@ implementations (Tianshou, sb3-contrib) use.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
 import torch
-from omegaconf import DictConfig
 
+from beta_rl import checks
 from beta_rl.objectives.trpo import TRPOLoss
-from beta_rl.trainers import checks
-from beta_rl.trainers.common import mlp_actor_critic, on_policy_batch, task_specs
-from beta_rl.trainers.loop import Algorithm, Metrics
+from beta_rl.trainers.loop import Algorithm, Metrics, own_args
 
-__all__ = ["TRPO", "build", "fit_critic"]
-
-
-def build(cfg: DictConfig, observation_spec, action_spec):
-    """Actor and critic (:func:`~beta_rl.trainers.common.mlp_actor_critic`) and their shared
-    observation norm."""
-    nets, actor, critic = mlp_actor_critic(cfg, observation_spec, action_spec)
-    return actor, critic, nets.norm
-
-
-def make_loss(cfg: DictConfig, actor, critic) -> TRPOLoss:
-    """The TRPO loss with the options of ``cfg.algo``."""
-    algo = cfg.algo
-    steps = {key: int(algo[key]) for key in ("cg_iters", "max_backtracks")}
-    names = ("max_kl", "cg_damping", "accept_ratio", "entropy_coeff", "gamma", "lmbda")
-    return TRPOLoss(actor, critic, **steps, **{key: float(algo[key]) for key in names})
+__all__ = ["TRPO", "fit_critic"]
 
 
 class TRPO(Algorithm):
-    """One natural-gradient policy step and an Adam fit of the critic per collected batch."""
+    """One natural-gradient policy step and an Adam fit of the critic per collected batch.
 
-    @staticmethod
-    def validate(cfg: DictConfig) -> None:
-        checks.workers(cfg)
-        checks.number(cfg, "algo.gamma", 0.0, 1.0)
-        checks.number(cfg, "algo.lmbda", 0.0, 1.0, open_low=False)
-        checks.number(cfg, "algo.entropy_coeff", 0.0, open_low=False)
-        for key in ("frames_per_batch", "cg_iters", "max_backtracks", "critic_epochs"):
-            checks.integer(cfg, f"algo.{key}", 1)
-        checks.integer(cfg, "algo.critic_minibatch", 1)
-        for key in ("max_kl", "lr_critic", "cg_damping"):
-            checks.number(cfg, f"algo.{key}", 0.0)
-        checks.number(cfg, "algo.accept_ratio", 0.0, open_low=False)
+    Args:
+        env: the task; ``**common``: ``dist``, ``dist_options``, ``model``, ``model_options``,
+            ``seed`` and ``device``, as every algorithm's (:class:`~beta_rl.trainers.loop.Algorithm`).
+        num_workers: collector processes (``auto``: one per available core).
+        frames_per_batch: frames per policy step (rounded up to whole steps of every copy).
+        max_kl: the trust region δ on the mean KL.
+        cg_iters: conjugate-gradient iterations.
+        cg_damping: the Fisher matrix's damping.
+        max_backtracks: line-search halvings.
+        accept_ratio: the least actual / expected improvement a step must reach.
+        gamma: the discount.
+        lmbda: GAE's λ.
+        entropy_coeff: the entropy bonus's weight.
+        hidden: the tanh MLPs' hidden layer sizes (policy and value).
+        lr_critic: Adam's learning rate for the value function.
+        critic_epochs: Adam epochs over each batch.
+        critic_minibatch: samples of one critic step.
+    """
 
-    def __init__(self, cfg: DictConfig, device: torch.device) -> None:
-        super().__init__(cfg, device)
-        algo = cfg.algo
-        self.frames_per_batch = on_policy_batch(algo)
-        observation_spec, self.action_spec = task_specs(cfg)
-        self.actor, critic, self.norm = build(cfg, observation_spec, self.action_spec)
-        self.loss = make_loss(cfg, self.actor, critic).to(device)
-        self.critic_optim = torch.optim.Adam(critic.parameters(), lr=float(algo.lr_critic))
+    name: ClassVar[str] = "trpo"
+    ARGS: ClassVar[dict[str, checks.Check]] = {
+        "num_workers": checks.workers,
+        "frames_per_batch": checks.integer(1),
+        "max_kl": checks.number(0.0),
+        "cg_iters": checks.integer(1),
+        "cg_damping": checks.number(0.0),
+        "max_backtracks": checks.integer(1),
+        "accept_ratio": checks.number(0.0, open_low=False),
+        "gamma": checks.number(0.0, 1.0),
+        "lmbda": checks.number(0.0, 1.0, open_low=False),
+        "entropy_coeff": checks.number(0.0, open_low=False),
+        "hidden": checks.sizes,
+        "lr_critic": checks.number(0.0),
+        "critic_epochs": checks.integer(1),
+        "critic_minibatch": checks.integer(1),
+    }
+
+    def __init__(
+        self,
+        env,
+        *,
+        num_workers: int | str = "auto",
+        frames_per_batch: int = 5000,
+        max_kl: float = 0.01,
+        cg_iters: int = 10,
+        cg_damping: float = 0.1,
+        max_backtracks: int = 10,
+        accept_ratio: float = 0.1,
+        gamma: float = 0.995,
+        lmbda: float = 0.97,
+        entropy_coeff: float = 0.001,
+        hidden: Sequence[int] = (64, 64),
+        lr_critic: float = 0.001,
+        critic_epochs: int = 5,
+        critic_minibatch: int = 256,
+        **common: Any,
+    ) -> None:
+        args = self.check_args(**own_args(locals()))
+        super().__init__(env, args, **common)
+        critic = self._on_policy_networks(env)
+        names = ("cg_iters", "max_backtracks", "max_kl", "cg_damping", "accept_ratio")
+        self.loss = TRPOLoss(
+            self.actor,
+            critic,
+            entropy_coeff=args["entropy_coeff"],
+            gamma=args["gamma"],
+            lmbda=args["lmbda"],
+            **{key: args[key] for key in names},
+        ).to(self.device)
+        self.critic_optim = torch.optim.Adam(critic.parameters(), lr=args["lr_critic"])
         self.optimizers = {"critic_optim": self.critic_optim}
 
     def update(self, batch) -> Metrics:
-        algo = self.cfg.algo
         batch = batch.reshape(-1, batch.shape[-1]).to(self.device)  # [envs, time]
         self.loss.compute_advantage(batch)
         flat = batch.reshape(-1)
@@ -71,7 +105,11 @@ class TRPO(Algorithm):
         except FloatingPointError:  # the surrogate's gradient (TRPOLoss checks it)
             raise self.diverged("the surrogate's gradient") from None
         critic_loss = fit_critic(
-            self.loss, self.critic_optim, flat, int(algo.critic_epochs), int(algo.critic_minibatch)
+            self.loss,
+            self.critic_optim,
+            flat,
+            self.args["critic_epochs"],
+            self.args["critic_minibatch"],
         )
         self.check_finite(
             {"trpo/kl": info.kl, "loss/critic": critic_loss}, parameters=self.loss.parameters()
