@@ -10,11 +10,12 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from beta_rl.report import claims as cl
 from beta_rl.report.cli import _argv, main
-from beta_rl.report.runs import Curve, presets
+from beta_rl.report.runs import csv_table, labelled, presets
 from beta_rl.report.stats import REPS
 
 ROOT = Path(__file__).parents[1]
@@ -120,13 +121,14 @@ def test_each_claim_declares_its_groups_and_the_thesis_direction():
 
 
 def test_a_declaration_that_names_no_runs_or_mixed_runs_is_an_error():
-    frames = np.arange(5) * 100.0
-    curves = [
-        Curve("p", "", s, "ac", "pendulum", d, frames, frames + s, overrides=ov)
+    curves = pd.DataFrame([
+        {"run": f"{d}/{s}", "algo": "ac", "env": "pendulum", "dist": d, "options": "", "seed": s,
+         "overrides": (f"dist={d}", f"seed={s}", *(["lr=0.1"] if s == 3 else [])),
+         "threshold": np.nan, "frames": f, "metric": "eval/return", "value": f + s}
         for d in ("beta", "gaussian")
         for s in range(4)
-        for ov in [{"dist": d, "seed": str(s), **({"lr": "0.1"} if s == 3 else {})}]
-    ]
+        for f in range(0, 500, 100)
+    ])  # fmt: skip
     spec = {"within": "env=pendulum", "better": "dist=beta", "than": "dist=gaussian"}
     with pytest.raises(KeyError, match="differ in more than their seed"):
         cl.judge("p", spec, curves, {"pendulum": 100}, 10)
@@ -186,16 +188,11 @@ def test_every_interval_in_the_readme_and_the_results_pages_is_a_generated_one()
 def test_the_numbers_in_the_prose_of_c5_and_c6_are_the_curves():
     """Two sentences whose numbers are no table's: TRPO Humanoid's last run to the threshold, and
     the fall-back shares of the three ACER InvertedPendulum Gaussian runs that fall back most."""
-    from collections import defaultdict
-
-    from beta_rl.report.runs import csv_curves
     from beta_rl.report.stats import per_run
 
     def groups(name: str) -> dict:
-        out = defaultdict(list)
-        for c in csv_curves(ROOT / "docs" / "results" / f"{name}_curves.csv"):
-            out[(c.env, c.dist)].append(c)
-        return out
+        table = labelled(csv_table(ROOT / "docs" / "results" / f"{name}_curves.csv"))
+        return dict(iter(table.groupby(["env", "dist"])))
 
     trpo = groups("fig4_2_trpo")
     last = max(per_run(trpo[("humanoid", d)]).reach.max() for d in ("beta", "gaussian"))

@@ -8,23 +8,24 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from omegaconf import OmegaConf
 
 from beta_rl.report import (
-    Curve,
+    COLUMNS,
     bootstrap_ci,
     compare,
-    csv_curves,
+    csv_table,
     export_curves,
     fallback_share,
     find_runs,
     iqm,
-    load_curves,
+    labelled,
+    load_table,
     main,
     probability_of_improvement,
     report,
@@ -33,6 +34,7 @@ from beta_rl.report import (
     tuning,
     write_summary,
 )
+from beta_rl.report.runs import runs_of
 
 REPS = 300  # bootstrap replications in tests (the product's default is 2,000)
 FRAMES = np.arange(0, 1100, 100)  # 11 evaluations, budget 1,000 frames
@@ -78,8 +80,20 @@ def _sweep(tmp_path: Path, seeds: int, envs=("pendulum",), algo="ac", name="swee
     return sweep
 
 
-def report_curves(sources):
-    return [c for src in sources for c in load_curves(src)]
+def _curves(*runs, algo="ac", env="p") -> pd.DataFrame:
+    """A labelled table of hand-made runs, each ``(label, seed, dist, frames, values)``, in one
+    panel ``p``."""
+    return pd.DataFrame([
+        {"run": f"{label}/{seed}", "algo": algo, "env": env, "dist": dist, "options": "",
+         "seed": seed, "overrides": (), "threshold": np.nan, "frames": f, "metric": "eval/return",
+         "value": v, "panel": "p", "label": label}
+        for label, seed, dist, frames, values in runs
+        for f, v in zip(frames, values, strict=True)
+    ])  # fmt: skip
+
+
+def _runs(table: pd.DataFrame) -> int:
+    return table.run.nunique()
 
 
 def _table(capsys, *args) -> str:
@@ -114,10 +128,11 @@ def test_three_seeds_print_the_mean_and_no_iqm(tmp_path, capsys):
 
 def test_the_two_metrics_on_a_hand_made_curve():
     frames = np.arange(6) * 100.0
-    runs = [
-        Curve("p", "g", 0, "ac", "pendulum", "beta", frames, np.array([0, 10, 30, 20, 25, 15.0])),
-        Curve("p", "g", 1, "ac", "pendulum", "beta", frames, np.array([0, 20, 10, 40, 15, 5.0])),
-    ]
+    runs = _curves(
+        ("g", 0, "beta", frames, np.array([0, 10, 30, 20, 25, 15.0])),
+        ("g", 1, "beta", frames, np.array([0, 20, 10, 40, 15, 5.0])),
+        env="pendulum",
+    )
     g = summarize(runs, threshold=25.0, reps=REPS)
     # Final return: the mean of the last 3 evaluations; 20 for both runs.
     np.testing.assert_allclose(g.finals, [20.0, 20.0])
@@ -138,10 +153,10 @@ def test_frames_to_the_threshold_ratio_with_its_interval(tmp_path):
     frames = np.arange(6) * 100.0
 
     def group(dist, firsts):
-        runs = []
-        for seed, first in enumerate(firsts):
-            values = np.where(frames >= first, 1.0, 0.0)
-            runs.append(Curve("p", f"dist={dist}", seed, "ac", "p", dist, frames, values))
+        runs = _curves(
+            *((f"dist={dist}", seed, dist, frames, np.where(frames >= first, 1.0, 0.0))
+              for seed, first in enumerate(firsts))
+        )  # fmt: skip
         return summarize(runs, threshold=1.0, reps=REPS)
 
     beta = group("beta", [100, 100, 100, 100])
@@ -166,9 +181,7 @@ def test_the_fall_back_share_and_which_distribution_falls_back_less():
     steady, plummets = np.array([0, 1, 1, 1, 1, 1.0]), np.array([0, 1, 0, 1, 0, 1.0])
 
     def group(dist, runs):
-        curves = [
-            Curve("p", f"dist={dist}", s, "ac", "p", dist, frames, v) for s, v in enumerate(runs)
-        ]
+        curves = _curves(*((f"dist={dist}", s, dist, frames, v) for s, v in enumerate(runs)))
         return summarize(curves, threshold=1.0, reps=REPS)
 
     beta = group("beta", [steady] * 4 + [np.zeros(6)])  # the last never reaches it: left out
@@ -193,7 +206,14 @@ def test_the_curves_csv_gives_the_same_table_as_its_sweep(tmp_path):
     sweep = _sweep(tmp_path, seeds=4, envs=("pendulum", "mountaincar"))
     csv = export_curves(sweep, tmp_path / "curves.csv")
     assert csv.read_text().splitlines()[0] == "algo,env,dist,seed,frames,value,overrides"
-    assert len(csv_curves(csv)) == 16
+    assert _runs(csv_table(csv)) == 16
+    # The table of the CSV is the sweep's, run for run and value for value, but for where each
+    # run is (its directory, or its line of the CSV).
+    table = load_table(sweep)
+    assert list(table.columns) == COLUMNS and set(table.metric) == {"eval/return"}
+    assert table.run.iloc[0] == str(sweep / "0") and csv_table(csv).run.iloc[0] == f"{csv}:2"
+    pd.testing.assert_frame_equal(table.drop(columns="run"), csv_table(csv).drop(columns="run"))
+    assert set(labelled(table).label) == {"dist=beta", "dist=gaussian"}
     _, md_sweep = report(sweep, reps=100)
     _, md_csv = report(csv, reps=100, out=tmp_path / "from_csv")
     assert md_csv.read_text() == md_sweep.read_text()
@@ -212,14 +232,14 @@ def test_several_sweeps_are_put_together(tmp_path, capsys):
     # _sweep draws the noise in order: "mc"'s curves are not "both"'s second half; so compare
     # the split sweeps with a CSV of themselves, and the task count with the joint sweep.
     csv = export_curves([pend, mc], tmp_path / "curves.csv")
-    assert len(csv_curves(csv)) == 16 == len(csv_curves(export_curves(both, tmp_path / "b.csv")))
+    assert _runs(csv_table(csv)) == 16 == _runs(csv_table(export_curves(both, tmp_path / "b.csv")))
     _, md_dirs = report([pend, mc], reps=100, out=tmp_path / "dirs")
     _, md_csv = report(csv, reps=100, out=tmp_path / "csv")
     assert md_csv.read_text() == md_dirs.read_text()
     assert "| mountaincar | dist=beta | 4 |" in md_dirs.read_text()
     assert "| pendulum | dist=beta | 4 |" in md_dirs.read_text()
     out = _table(capsys, pend, mc, "--out", tmp_path / "cli", "--curves", tmp_path / "c.csv")
-    assert "| all 2 | — | " in out and len(csv_curves(tmp_path / "c.csv")) == 16
+    assert "| all 2 | — | " in out and _runs(csv_table(tmp_path / "c.csv")) == 16
     # A committed CSV takes the runs of a later sweep: the same file as both sweeps' at once.
     grown = export_curves([export_curves(pend, tmp_path / "grown.csv"), mc], tmp_path / "grown.csv")
     assert grown.read_bytes() == csv.read_bytes()
@@ -249,7 +269,7 @@ def test_sweeps_that_differ_in_one_override_stay_apart(tmp_path):
         for seed in range(2):
             curve = -1000 + (lr * 1000) * np.ones(FRAMES.size) + seed
             _job(tmp_path / name, seed, curve, seed=seed, lr=lr)
-    assert {c.label for c in report_curves([tmp_path / "a"])} == {"runs"}
+    assert set(labelled(load_table(tmp_path / "a")).label) == {"runs"}
     _, md = report([tmp_path / "a", tmp_path / "b"], reps=100, out=tmp_path / "out")
     rows = [r for r in md.read_text().splitlines() if r.startswith("| pendulum | algo.lr_actor=")]
     assert len(rows) == 2 and "| 2 |" in rows[0] and "| 2 |" in rows[1]
@@ -261,8 +281,9 @@ def test_the_committed_curves_of_figure_4_1_give_the_table(tmp_path, capsys):
     rows = [r for r in out.splitlines() if r.startswith("| pendulum | dist=")]
     assert len(rows) == 2 and all("| 10 | 400,000 |" in r for r in rows)
     assert "| -400 |" in rows[0] and "P(Beta > Gaussian)" in out
-    beta = [c for c in csv_curves(committed) if c.dist == "beta"]
-    finals = sorted(np.mean(c.values[-3:]) for c in beta)
+    table = csv_table(committed)
+    beta = table[(table.env == "pendulum") & (table.dist == "beta")]
+    finals = sorted(beta.groupby("run").value.agg(lambda v: np.mean(v.to_numpy()[-3:])))
     assert f"| {np.mean(finals[2:8]):.1f} [" in rows[0]  # IQM of 10: the middle 6 (trim 2.5 → 2)
     mc = [r for r in out.splitlines() if r.startswith("| mountaincar | dist=")]
     assert len(mc) == 2 and all("| 10 | 200,000 |" in r and "| 80 |" in r for r in mc)
@@ -333,9 +354,8 @@ def test_the_committed_acer_reruns_give_their_table(tmp_path, capsys):
 def test_the_committed_tables_are_what_their_curves_give(name, panel, versus):
     """docs/results/<preset>.md holds the report's tables of its curves, number for number."""
     results = Path(__file__).parents[1] / "docs" / "results"
-    groups = defaultdict(list)
-    for c in csv_curves(results / f"{name}_curves.csv", panel):
-        groups[(c.panel, c.label)].append(c)
+    curves = labelled(csv_table(results / f"{name}_curves.csv"), panel)
+    groups = dict(iter(curves.groupby(["panel", "label"])))
     table = report_table([summarize(groups[k]) for k in sorted(groups)], panel, versus=versus)
     blocks = table.split("\n\n")[:2]  # the groups' table and the pairs' (not the caption)
     for block in blocks if versus == "dist" else blocks[1:]:  # C8's page: its pairs only
@@ -440,11 +460,13 @@ def test_a_run_is_finished_by_its_summary_or_an_older_runs_learning_curve(tmp_pa
     sweep = _sweep(tmp_path, seeds=1)
     runs = sorted(p for p in sweep.iterdir())
     summary = json.loads((runs[0] / "summary.json").read_text())
+    table = load_table(sweep)
+    first = table[table.run == str(runs[0])].value.to_numpy()
     assert summary["frames"] == 1000 and summary["final"] == pytest.approx(
-        np.mean(load_curves(sweep)[0].values[-3:]), abs=1e-3
+        np.mean(first[-3:]), abs=1e-3
     )
     (runs[0] / "summary.json").unlink()  # unfinished: skipped
     (runs[1] / "summary.json").unlink()
     (runs[1] / "learning_curve.png").write_bytes(b"")  # a run older than the summary
-    assert [c.dist for c in load_curves(sweep)] == ["gaussian"]
+    assert [r.dist for r in runs_of(load_table(sweep))] == ["gaussian"]
     assert f"skipping unfinished run {runs[0]}" in capsys.readouterr().err

@@ -22,7 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from beta_rl.report.runs import Curve, csv_curves, presets
+import pandas as pd
+
+from beta_rl.report.runs import csv_table, labelled, presets, runs_of, settings
 from beta_rl.report.stats import MIN_RUNS_IQM, REPS, final_poi, frames_ratio, per_run
 from beta_rl.report.tables import markdown
 
@@ -103,34 +105,37 @@ def _tokens(spec: str | list[str] | None) -> dict[str, str]:
         raise KeyError(f"{spec}: allowed: key=value overrides, e.g. env=humanoid") from None
 
 
-def _has(curve: Curve, wanted: dict[str, str]) -> bool:
-    fields = {"algo": curve.algo, "env": curve.env, "dist": curve.dist}
-    return all(curve.overrides.get(k, fields.get(k)) == v for k, v in wanted.items())
+def _has(run, wanted: dict[str, str]) -> bool:
+    fields = {"algo": run.algo, "env": run.env, "dist": run.dist}
+    overrides = settings(run)
+    return all(overrides.get(k, fields.get(k)) == v for k, v in wanted.items())
 
 
-def _group(curves: list[Curve], name: str, wanted: dict[str, str]) -> list[Curve]:
-    mine = [c for c in curves if _has(c, wanted)]
-    settings = {frozenset((k, v) for k, v in c.overrides.items() if k != "seed") for c in mine}
+def _group(table: pd.DataFrame, name: str, wanted: dict[str, str]) -> pd.DataFrame:
+    """The rows of the runs that have ``wanted``: at least MIN_RUNS_IQM, apart in their seed only."""
+    mine = [r for r in runs_of(table) if _has(r, wanted)]
+    kinds = {frozenset((k, v) for k, v in settings(r).items() if k != "seed") for r in mine}
     if len(mine) < MIN_RUNS_IQM:
         raise KeyError(f"{name}: {len(mine)} runs have {wanted}; the rule needs {MIN_RUNS_IQM}")
-    if len(settings) > 1 or len({c.seed for c in mine}) < len(mine):
+    if len(kinds) > 1 or len({r.seed for r in mine}) < len(mine):
         raise KeyError(f"{name}: the runs with {wanted} differ in more than their seed")
-    return mine
+    return table[table.run.isin([r.run for r in mine])]
 
 
-def judge(preset: str, spec: dict, curves: list[Curve], thresholds: dict, reps: int):
-    """The :class:`Comparison` of one ``compare`` entry of a claim declared in ``preset``."""
+def judge(preset: str, spec: dict, table: pd.DataFrame, thresholds: dict, reps: int):
+    """The :class:`Comparison` of one ``compare`` entry of a claim declared in ``preset``, on the
+    rows of its curves (:func:`~beta_rl.report.runs.labelled`)."""
     where = _tokens(spec.get("within"))
-    a = _group(curves, preset, {**where, **_tokens(spec["better"])})
-    b = _group(curves, preset, {**where, **_tokens(spec["than"])})
-    env = sorted({c.env for c in a + b})
+    a = _group(table, preset, {**where, **_tokens(spec["better"])})
+    b = _group(table, preset, {**where, **_tokens(spec["than"])})
+    env = sorted({*a.env, *b.env})
     if len(env) > 1 or env[0] not in thresholds:
         raise KeyError(f"{preset}: {spec}: one task with a threshold; got {env}")
-    threshold = float(thresholds[a[0].env])
+    threshold = float(thresholds[env[0]])
     ga, gb = per_run(a, threshold), per_run(b, threshold)
     return Comparison(
         " ".join(f"{k}={v}" for k, v in where.items()), spec["better"], spec["than"],
-        spec.get("thesis", "better"), (len(a), len(b)), threshold, final_poi(ga, gb, reps),
+        spec.get("thesis", "better"), (ga.n, gb.n), threshold, final_poi(ga, gb, reps),
         frames_ratio(ga, gb, reps),
     )  # fmt: skip
 
@@ -151,9 +156,9 @@ def claims(results: str | Path = RESULTS, reps: int = REPS) -> list[dict]:
         path = Path(results) / f"{preset}_curves.csv"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such file (the curves of {preset}'s claims)")
-        curves = csv_curves(path)
+        table = labelled(csv_table(path))
         for cid, claim in declared.items():
-            found = [judge(preset, s, curves, block["thresholds"], reps) for s in claim["compare"]]
+            found = [judge(preset, s, table, block["thresholds"], reps) for s in claim["compare"]]
             out.append(
                 {
                     "id": cid, "says": claim["says"], "earlier": claim.get("earlier"),

@@ -10,7 +10,6 @@ from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backe
 from matplotlib.ticker import EngFormatter
 
 from beta_rl.loggers import read_metrics
-from beta_rl.report.runs import LAST
 
 
 def plot_learning_curve(run_dir: str | Path, title: str = "") -> Path:
@@ -49,9 +48,11 @@ def report_figure(groups: Sequence, metric: str, reps: int) -> Figure:
     """Per panel the learning curves (IQM with its 95% pointwise stratified-bootstrap band from
     4 runs on; below, the mean with the runs' min–max) above the performance profiles of the
     final returns (the fraction of runs ending above τ, with its 95% band)."""
+    # Here: a training run's end-of-run plot (above) needs neither scipy nor pandas (runs).
     from rliable import library as rly
-    from scipy.stats import trim_mean  # here: a training run's end-of-run plot needs no scipy
+    from scipy.stats import trim_mean
 
+    from beta_rl.report.runs import LAST
     from beta_rl.report.stats import MIN_RUNS_IQM, _root_logging_kept, bootstrap
 
     panels = sorted({g.panel for g in groups})

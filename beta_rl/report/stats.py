@@ -11,8 +11,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 
-from beta_rl.report.runs import LAST, Curve, preset_thresholds
+from beta_rl.report.runs import LAST, preset_thresholds
 
 #: IQM only from this many runs on: with 3 the 25% trimmed mean trims nothing (it is the mean).
 MIN_RUNS_IQM = 4
@@ -148,30 +149,46 @@ class Group:
         return float(mean[i]), float(self.curves[:, i].std()), float(self.grid[i])
 
 
-def _cut(curve: Curve, budget: float) -> tuple[np.ndarray, np.ndarray]:
-    keep = curve.frames <= budget
-    return curve.frames[keep], curve.values[keep]
+def _curves(table: pd.DataFrame) -> list[tuple]:
+    """Each run's ``(first row, frames, values)`` from its rows, in order of seed (runs of one
+    seed in the table's order)."""
+    curves = [
+        (
+            next(rows.itertuples(index=False)),
+            rows.frames.to_numpy(float),
+            rows.value.to_numpy(float),
+        )
+        for _, rows in table.groupby("run", sort=False)
+    ]
+    return sorted(curves, key=lambda c: c[0].seed)
+
+
+def _cut(frames: np.ndarray, values: np.ndarray, budget: float) -> tuple[np.ndarray, np.ndarray]:
+    keep = frames <= budget
+    return frames[keep], values[keep]
 
 
 def per_run(
-    curves: Sequence[Curve], threshold: float | None = None, budget: float | None = None
+    table: pd.DataFrame, threshold: float | None = None, budget: float | None = None
 ) -> Group:
     """The per-run numbers of one group of runs (seeds apart), without intervals.
 
     Args:
-        curves: the group's runs.
+        table: the group's rows, of one metric, with their ``panel`` and ``label``
+            (:func:`~beta_rl.report.runs.labelled`).
         threshold: the return to reach; None: the runs' ``experiment.thresholds.<env>``, else the
             preset's (:func:`~beta_rl.report.runs.preset_thresholds`), else none.
         budget: cut the curves at these frames (default: the shortest run's last evaluation).
     """
-    curves = sorted(curves, key=lambda c: c.seed)
-    first = curves[0]
-    end = min(float(c.frames[-1]) for c in curves)
+    curves = _curves(table)
+    first = curves[0][0]
+    end = min(float(x[-1]) for _, x, _ in curves)
     budget = end if budget is None else min(budget, end)
-    finals = np.array([np.mean(_cut(c, budget)[1][-LAST:]) for c in curves])
-    grid = _cut(first, budget)[0]
-    matrix = np.stack([np.interp(grid, *_cut(c, budget)) for c in curves])
-    if threshold is None:
+    cut = [_cut(x, y, budget) for _, x, y in curves]
+    finals = np.array([np.mean(y[-LAST:]) for _, y in cut])
+    grid = cut[0][0]
+    matrix = np.stack([np.interp(grid, x, y) for x, y in cut])
+    if threshold is None and not np.isnan(first.threshold):
         threshold = first.threshold
     if threshold is None:
         threshold = preset_thresholds().get((first.algo, first.env))
@@ -179,27 +196,26 @@ def per_run(
     if threshold is not None:
         reach, reached = np.empty(len(curves)), np.zeros(len(curves), bool)
         fallback = np.empty(len(curves))
-        for i, c in enumerate(curves):
-            x, y = _cut(c, budget)
+        for i, (x, y) in enumerate(cut):
             hit = np.nonzero(y >= threshold)[0]
             reached[i] = hit.size > 0
             reach[i] = x[hit[0]] if hit.size else budget  # never: counted at the budget
             fallback[i] = fallback_share(y, threshold)
     return Group(
-        first.panel, first.label, first.algo, first.env, first.dist, [c.seed for c in curves],
+        first.panel, first.label, first.algo, first.env, first.dist, [c[0].seed for c in curves],
         budget, finals, grid, matrix, threshold, reach, reached, fallback,
     )  # fmt: skip
 
 
 def summarize(
-    curves: Sequence[Curve],
+    table: pd.DataFrame,
     threshold: float | None = None,
     budget: float | None = None,
     reps: int = REPS,
 ) -> Group:
     """:func:`per_run`, with the IQM and mean of the final returns and the IQM of the frames to
     the threshold, each with its interval, from :data:`MIN_RUNS_IQM` runs on."""
-    g = per_run(curves, threshold, budget)
+    g = per_run(table, threshold, budget)
     if g.n >= MIN_RUNS_IQM:
         point, ci = bootstrap(g.finals.reshape(-1, 1), _iqm_and_mean, reps)
         g.stats = {k: (point[i], ci[0, i], ci[1, i]) for i, k in enumerate(("iqm", "mean"))}

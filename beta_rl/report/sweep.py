@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import sys
-from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 
+import pandas as pd
+
 from beta_rl.report.figures import report_figure
-from beta_rl.report.runs import Curve, labelled, load_curves, sources
+from beta_rl.report.runs import labelled, load_table, runs_of, settings, sources
 from beta_rl.report.stats import REPS, summarize
 from beta_rl.report.tables import pairs, report_table
 
@@ -44,28 +45,27 @@ def report(
     """
     paths = sources(sweep_dir)
     source = paths[0]
-    curves: list[Curve] = []
+    tables: list[pd.DataFrame] = []
     for s in paths:
         try:
-            curves += load_curves(s, metric, panel)
+            tables.append(load_table(s, metric))
         except FileNotFoundError:
             if len(paths) == 1:
                 raise
             # One of several (e.g. a sweep still on its first jobs): report the others.
             print(f"beta-rl-report: no finished runs under {s}; left out", file=sys.stderr)
-    if not curves:
+    if not tables:
         raise FileNotFoundError(f"no finished runs under {', '.join(map(str, paths))}")
-    runs = [(c.algo, c.env, c.dist, c.seed, frozenset(c.overrides.items())) for c in curves]
+    runs = [(r.algo, r.env, r.dist, r.seed, frozenset(settings(r).items()))
+            for t in tables for r in runs_of(t)]  # fmt: skip
     if len(set(runs)) < len(runs):
         twice = next(r for r in runs if runs.count(r) > 1)
         raise KeyError(f"the run {twice[:4]} {sorted(twice[4])} is in two of {paths}")
-    if len(paths) > 1:  # one labelling over all sources: what tells their runs apart
-        curves = labelled(curves, panel)
-    by_group: dict[tuple[str, str], list[Curve]] = defaultdict(list)
-    for c in curves:
-        by_group[(c.panel, c.label)].append(c)
+    # One labelling over all sources: what tells their runs apart.
+    table = labelled(pd.concat(tables, ignore_index=True), panel)
+    by_group = dict(iter(table.groupby(["panel", "label"], sort=False)))
     # A bad --versus fails before the bootstrap (one run per group stands for it: same labels).
-    if versus != "dist" and not pairs([by_group[k][0] for k in sorted(by_group)], versus):
+    if versus != "dist" and not pairs([runs_of(by_group[k])[0] for k in sorted(by_group)], versus):
         labels = sorted({label for _, label in by_group})
         raise KeyError(f"--versus {versus}: no two groups of a panel differ only in it "
                        f"(the groups: {', '.join(labels)})")  # fmt: skip

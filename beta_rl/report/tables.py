@@ -42,7 +42,7 @@ def _k(frames: float) -> str:
 
 
 def value_of(g, key: str) -> str | None:
-    """The value of override ``key`` in a group's (or a curve's) label, or None."""
+    """The value of override ``key`` in a group's (or a run's) label, or None."""
     return next((t.split("=", 1)[1] for t in g.label.split() if t.startswith(f"{key}=")), None)
 
 
@@ -58,7 +58,7 @@ def pairs(groups: Sequence, versus: str = "dist") -> list[tuple]:
     """``(a, b, rest)``: groups of one panel whose labels differ only in the ``versus`` override:
     Beta against each Gaussian for ``dist``; for another key, each of its values against the
     panel's lowest (e.g. ``replay_ratio=4`` against ``replay_ratio=0.25``). Only ``panel``,
-    ``label`` and ``dist`` are read, so a curve can stand for its group."""
+    ``label`` and ``dist`` are read, so a run (a row of the table) can stand for its group."""
 
     def rest(g) -> str:
         return " ".join(t for t in g.label.split() if not t.startswith(f"{versus}=")) or "—"

@@ -4,8 +4,6 @@ selection seeds, the best per (algo, env, dist) written as the ``tuned`` config 
 
 from __future__ import annotations
 
-import csv
-import json
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
@@ -15,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from beta_rl.report.runs import LAST, final_return, finished
+from beta_rl.report.runs import LAST, csv_table, final_return, finished, runs_of
 from beta_rl.report.runs import sources as sources_of
 from beta_rl.report.tables import markdown
 
@@ -35,17 +33,13 @@ def _tuning_runs(source: Path) -> list[tuple[tuple, int, float]]:
     :data:`TUNED_KEYS` values, ``score`` its :func:`final_return` (−inf for a failed run)."""
     runs = []
     if source.suffix == ".csv":
-        curves: dict[tuple, list[tuple[int, float]]] = defaultdict(list)
-        with open(source, newline="") as f:
-            for row in csv.DictReader(f):
-                if not row.get("overrides"):
-                    raise KeyError(f"{source}: no overrides column; write it again with --curves")
-                key = (row["seed"], row["overrides"])
-                curves[key].append((int(row["frames"]), float(row["value"])))
-        for (seed, overrides), points in curves.items():
-            cfg = _composed(tuple(o for o in json.loads(overrides) if not o.startswith("seed=")))
-            values = [v for _, v in sorted(points)[-LAST:]]
-            runs.append((_tuning_key(cfg), int(seed), float(np.mean(values))))
+        table = csv_table(source)
+        finals = table.groupby("run", sort=False).value.agg(lambda v: np.mean(v.to_numpy()[-LAST:]))
+        for run in runs_of(table):
+            if not isinstance(run.overrides, tuple):
+                raise KeyError(f"{source}: no overrides column; write it again with --curves")
+            cfg = _composed(tuple(o for o in run.overrides if not o.startswith("seed=")))
+            runs.append((_tuning_key(cfg), run.seed, float(finals[run.run])))
         return runs
     for config_file in sorted(source.glob("**/.hydra/config.yaml")):
         run = config_file.parent.parent
