@@ -380,6 +380,50 @@ def test_the_installed_command_on_a_sweep(tmp_path):
     assert png.stat().st_size > 5000 and md.read_text() in out.stdout
 
 
+#: The command's code, run where pandas does not import (as without the report extra).
+WITHOUT_PANDAS = """
+import sys
+
+class NoPandas:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == "pandas":
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+
+sys.meta_path.insert(0, NoPandas())
+from beta_rl.report import main
+
+main()
+"""
+
+
+def test_without_the_report_extra_the_command_is_one_line_and_exit_code_2(tmp_path):
+    for argv in (["claims", "--results", str(tmp_path)], [str(tmp_path)]):
+        out = subprocess.run(
+            [sys.executable, "-c", WITHOUT_PANDAS, *argv],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert out.returncode == 2 and out.stdout == "", out.stderr[-2000:]
+        assert out.stderr == (
+            "beta-rl-report: error: needs the report extra (No module named 'pandas'); "
+            "allowed: pip install 'beta-rl[report]'\n"
+        )
+
+
+def test_every_exported_name_is_its_modules():
+    """The package imports its names on first use: each one listed resolves, and ``tuning`` is
+    the function (no module of the package has an exported name)."""
+    import beta_rl.report as package
+
+    assert sorted(package.__all__) == sorted([*package._LAZY, "main"])
+    for name in package.__all__:
+        assert getattr(package, name) is getattr(
+            sys.modules[package._LAZY.get(name, "beta_rl.report.cli")], name
+        )
+    assert package.tuning.__module__ == "beta_rl.report.tuned"
+
+
 def test_versus_compares_the_values_of_another_override(tmp_path, capsys):
     """``--panel dist --versus KEY`` (C8: does a higher replay ratio help each distribution?):
     per distribution, each value of KEY against the lowest, in numeric order."""

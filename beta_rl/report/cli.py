@@ -29,14 +29,28 @@ RUN_DIR...``, ``--claims``.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from beta_rl.errors import ConfigError
-from beta_rl.report.stats import REPS
 
 COMMANDS = ("table", "claims", "tuning", "rollouts")
+#: The packages of the ``report`` extra (pyproject.toml): the command does not run without them.
+EXTRA = ("pandas", "matplotlib", "rliable", "scipy")
+
+
+def _require_extra() -> None:
+    """Exit with one line and code 2 where a package of the ``report`` extra does not import:
+    checked before the report's modules are imported, instead of their traceback."""
+    for name in EXTRA:
+        try:
+            importlib.import_module(name)
+        except ImportError as err:
+            print(f"beta-rl-report: error: needs the report extra ({err}); allowed: pip install "
+                  "'beta-rl[report]'", file=sys.stderr)  # fmt: skip
+            sys.exit(2)
 
 
 def _argv(argv: list[str]) -> list[str]:
@@ -54,6 +68,8 @@ def _argv(argv: list[str]) -> list[str]:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from beta_rl.report.stats import REPS
+
     parser = argparse.ArgumentParser(
         prog="beta-rl-report", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
@@ -103,6 +119,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    _require_extra()
     parser = _parser()
     args = parser.parse_args(_argv(list(sys.argv[1:] if argv is None else argv)))
     if getattr(args, "reps", 1) < 1:
@@ -131,7 +148,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         out = args.out or args.results / "claims.md"
         print(f"wrote {run(lambda: claims.write(out, args.results, args.reps, args.readme))}")
     elif args.command == "tuning":
-        from beta_rl.report.tuning import tuning
+        from beta_rl.report.tuned import tuning
 
         print(run(lambda: tuning(args.sources, args.write_tuned)), end="")
         curves()
