@@ -26,21 +26,22 @@ built or written, and names the config key in its one-line errors (``algo.gamma=
 from __future__ import annotations
 
 import inspect
+import re
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from hydra.utils import get_class
 from omegaconf import DictConfig, OmegaConf
 
 from beta_rl import checks
-from beta_rl.envs import EnvFactory
+from beta_rl.arguments import ALGORITHMS, DIST_OPTIONS, LOGGERS, MODELS, check_dist_options
 from beta_rl.errors import ConfigError
-from beta_rl.loggers import LOGGERS, RunLogger, check_logger
-from beta_rl.models import MODELS
-from beta_rl.policies import action_bounds, check_dist, policy_family
 from beta_rl.threads import job_threads
-from beta_rl.trainers.common import resolve_device
-from beta_rl.trainers.loop import COMMON_ARGS, Algorithm
+
+if TYPE_CHECKING:  # the objects this module builds import torch: each function imports its own
+    from beta_rl.envs import EnvFactory
+    from beta_rl.loggers import RunLogger
+    from beta_rl.trainers.loop import Algorithm
 
 __all__ = [
     "algorithm",
@@ -67,6 +68,9 @@ CONFIG_KEYS = {
 #: one batch (the task's ``envs``).
 NOT_ARGUMENTS = ("name", "_target_", "envs_per_worker", "num_envs", "rbf")
 _MISSING = object()
+#: The built-in algorithms by ``algo._target_``: their checks without importing their classes.
+_KNOWN = {a.target: a for a in ALGORITHMS.values()}
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
 
 def plain(node: Any) -> Any:
@@ -85,6 +89,10 @@ def _get(cfg: DictConfig, key: str, default: Any = _MISSING) -> Any:
 
 def algorithm_class(cfg: DictConfig) -> type[Algorithm]:
     """The :class:`~beta_rl.trainers.loop.Algorithm` that ``algo._target_`` names."""
+    from hydra.utils import get_class
+
+    from beta_rl.trainers.loop import Algorithm
+
     target = cfg.algo.get("_target_")
     try:
         cls = get_class(str(target))
@@ -99,7 +107,9 @@ def algorithm_class(cfg: DictConfig) -> type[Algorithm]:
 
 
 def _parameters(cls: type[Algorithm]) -> dict[str, inspect.Parameter]:
-    """The class's own keyword arguments (beside :data:`COMMON_ARGS`)."""
+    """The class's own keyword arguments (beside the ones of every algorithm)."""
+    from beta_rl.trainers.loop import COMMON_ARGS
+
     params = inspect.signature(cls.__init__).parameters
     return {
         name: p
@@ -112,9 +122,8 @@ def algorithm_args(cfg: DictConfig) -> dict[str, Any]:
     """The algorithm's own keyword arguments from the config (those it leaves out keep the
     class's defaults), checked by the class (:meth:`~beta_rl.trainers.loop.Algorithm.check_args`)
     with the config's key in any error."""
-    cls = algorithm_class(cfg)
-    params = _parameters(cls)
-    known = {CONFIG_KEYS.get(name, f"algo.{name}") for name in params}
+    names, check = _arguments(cfg)
+    known = {CONFIG_KEYS.get(name, f"algo.{name}") for name in names}
     for key in cfg.algo:
         if key not in NOT_ARGUMENTS and f"algo.{key}" not in known:
             raise ConfigError(
@@ -122,24 +131,39 @@ def algorithm_args(cfg: DictConfig) -> dict[str, Any]:
                 f"option {key}"
             )
     args = {}
-    for name in params:
+    for name in names:
         value = _get(cfg, CONFIG_KEYS.get(name, f"algo.{name}"), default=_MISSING)
         if value is not _MISSING:
             args[name] = value
     try:
-        return cls.check_args(**args)
+        return check(**args)
     except checks.ArgumentError as err:
         raise err.renamed(CONFIG_KEYS.get(err.name, f"algo.{err.name}")) from None
+
+
+def _arguments(cfg: DictConfig) -> tuple[list[str], Callable[..., dict[str, Any]]]:
+    """The names of the algorithm's own arguments and their check: a built-in algorithm's from
+    :data:`~beta_rl.arguments.ALGORITHMS` (no import), another one's from its class."""
+    known = _KNOWN.get(str(cfg.algo.get("_target_")))
+    if known is not None:
+        return list(known.checks), lambda **args: checks.check_all(known.checks, args)
+    cls = algorithm_class(cfg)
+    return list(_parameters(cls)), cls.check_args
+
+
+def _envs(cfg: DictConfig) -> int:
+    envs_key = "algo.num_envs" if "num_envs" in cfg.algo else "algo.envs_per_worker"
+    return checks.integer(1)(envs_key, _get(cfg, envs_key, 1))
 
 
 def env_factory(cfg: DictConfig) -> EnvFactory:
     """The task of ``env`` (``id``, ``kwargs``, ``forward_velocity``) with the algorithm's copies
     per batch (``algo.envs_per_worker``, or ``algo.num_envs`` for the actor-critic)."""
-    envs_key = "algo.num_envs" if "num_envs" in cfg.algo else "algo.envs_per_worker"
-    envs = checks.integer(1)(envs_key, _get(cfg, envs_key, 1))
+    from beta_rl.envs import EnvFactory
+
     kwargs = _get(cfg, "env.kwargs", None) or {}
     return EnvFactory(
-        str(_get(cfg, "env.id")), kwargs, envs, _get(cfg, "env.forward_velocity", None)
+        str(_get(cfg, "env.id")), kwargs, _envs(cfg), _get(cfg, "env.forward_velocity", None)
     )
 
 
@@ -168,7 +192,9 @@ def learn_settings(cfg: DictConfig) -> dict[str, Any]:
 
 def validate(cfg: DictConfig) -> None:
     """Check every user-settable value a run depends on, by the checks of the classes that use
-    them, before anything is built; raise a one-line ``ConfigError`` naming the config key."""
+    them, before anything is built; raise a one-line ``ConfigError`` naming the config key. The
+    built-in algorithms, distributions, models and loggers are checked without importing torch
+    (:mod:`beta_rl.arguments`)."""
     rename = {
         "total_frames": "total_frames",
         "log_interval_frames": "log_interval_frames",
@@ -184,20 +210,29 @@ def validate(cfg: DictConfig) -> None:
         checks.integer(1)(rename[name], settings[name])
     job_threads(_get(cfg, "threads"))
     device = _get(cfg, "device")
-    if not isinstance(device, str):
+    if not isinstance(device, str) or not _DEVICE.match(device):
         raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
-    resolve_device(device)
+    if device not in ("auto", "cpu"):  # whether it exists here: torch's answer
+        from beta_rl.trainers.common import resolve_device
+
+        resolve_device(device)
     dist, options = _dist(cfg)
-    policy_family(dist, "dist.name")
-    check_dist(dist, options)
+    if dist in DIST_OPTIONS:
+        check_dist_options(dist, DIST_OPTIONS[dist], options)
+    else:  # a family registered by user code (beta_rl.policies.register_family)
+        from beta_rl.policies import check_dist, policy_family
+
+        policy_family(dist, "dist.name")
+        check_dist(dist, options)
     backend = _get(cfg, "logger.backend")
     if backend not in LOGGERS:
         raise ConfigError(f"logger.backend={backend}; allowed: {', '.join(LOGGERS)}")
     if _get(cfg, "model.name") not in MODELS:
         raise ConfigError(f"model={_get(cfg, 'model.name')}; allowed: {', '.join(MODELS)}")
-    cls = algorithm_class(cfg)
-    cls.check_setting(dist, str(_get(cfg, "env.id")))
-    env_factory(cfg)
+    known = _KNOWN.get(str(cfg.algo.get("_target_")))
+    refuse = known.refuse if known is not None else algorithm_class(cfg).check_setting
+    refuse(dist, str(_get(cfg, "env.id")))
+    _envs(cfg)
     algorithm_args(cfg)
     resume = _get(cfg, "resume", None)
     if resume is not None and resume != "auto" and not Path(str(resume)).is_file():
@@ -211,6 +246,8 @@ def validate(cfg: DictConfig) -> None:
 def check_task(cfg: DictConfig) -> None:
     """Checks against the task, on one copy: its id, its ``kwargs`` (an ATV map file), an action
     space the distribution fits, observations the model fits."""
+    from beta_rl.policies import action_bounds
+
     env = env_factory(cfg)(1)
     try:
         action_bounds(env.action_spec_unbatched, _get(cfg, "dist.name"))
@@ -256,6 +293,8 @@ def logger(
 ) -> RunLogger:
     """The run's :class:`~beta_rl.loggers.RunLogger` (``logger`` group), with the whole run
     config as its hyper-parameters."""
+    from beta_rl.loggers import RunLogger
+
     group = _get(cfg, "logger")
     return RunLogger(
         run_dir,
@@ -273,4 +312,6 @@ def logger(
 
 def check_logger_settings(cfg: DictConfig) -> None:
     """:func:`~beta_rl.loggers.check_logger` on the ``logger`` group."""
+    from beta_rl.loggers import check_logger
+
     check_logger(_get(cfg, "logger.backend"), _get(cfg, "logger.mode", "offline"))

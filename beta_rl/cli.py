@@ -40,21 +40,6 @@ def _interrupt(signum: int, frame: object) -> None:
     raise Interrupted(signum)
 
 
-def _setting_up_a_worker() -> bool:
-    """Whether this process is a multiprocessing worker being set up (spawn re-imports the main
-    module, hence this one, before it unpickles and imports the worker's code)."""
-    process = sys.modules.get("multiprocessing.process")
-    return process is not None and getattr(process.current_process(), "_inheriting", False)
-
-
-# A collector worker ignores Ctrl-C and SIGTERM from its first moment (the learner decides the
-# stop and shuts it down): a spawned process starts with no signal blocked, and a signal during
-# its imports would otherwise kill it with a traceback and take the learner down.
-if _setting_up_a_worker():
-    for _signum in STOP_SIGNALS:
-        signal.signal(_signum, signal.SIG_IGN)
-
-
 def main() -> None:
     """Console-script entry point: :func:`beta_rl.app.main` with SIGINT and SIGTERM stopping at
     once (training installs its own graceful handlers for its duration)."""

@@ -33,6 +33,7 @@ from torch import distributions as D
 from torch.distributions import constraints
 
 from beta_rl import when_imported
+from beta_rl.arguments import CLIP_MODES  # the two clipping approaches of §3.2
 
 if TYPE_CHECKING:
     from torchrl.modules import TruncatedNormal
@@ -47,8 +48,6 @@ __all__ = [
     "policy_kl",
 ]
 
-#: The two clipping approaches of §3.2 (see :class:`BoundedNormal`).
-CLIP_MODES = ("env", "action")
 _EMPTY = torch.Size()
 
 

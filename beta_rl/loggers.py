@@ -31,14 +31,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from torchrl.record.loggers import TensorboardLogger
-
+from beta_rl.arguments import LOGGERS, WANDB_MODES
 from beta_rl.errors import ConfigError, DiskFull
 
 __all__ = ["LOGGERS", "RunLogger", "check_logger", "read_metrics", "run_tags", "write_summary"]
 
-LOGGERS = ("wandb", "csv", "tensorboard", "none")
-WANDB_MODES = ("offline", "online", "disabled")
 CSV_NAME = "metrics.csv"
 SUMMARY = "summary.json"  # written last: the mark that a run ended, with its final metrics
 LAST_EVALS = 3  # the final return: the mean of the last this many evaluations
@@ -170,7 +167,7 @@ def _make_torchrl_logger(
                 _truncate_rows(path, resume_frames, header=False)
         return CSVLogger(exp_name, log_dir=str(run_dir / "csv"))
     if backend == "tensorboard":
-        return _TensorboardLogger(exp_name, str(run_dir / "tensorboard"), resume_frames)
+        return _tensorboard_logger(exp_name, str(run_dir / "tensorboard"), resume_frames)
     # Offline must never touch the network or ask for an account.
     os.environ["WANDB_MODE"] = mode
     os.environ.setdefault("WANDB_SILENT", "true")
@@ -191,20 +188,21 @@ def _make_torchrl_logger(
     )
 
 
-class _TensorboardLogger(TensorboardLogger):
+def _tensorboard_logger(exp_name: str, log_dir: str, resume_frames: int | None = None):
     """TorchRL's TensorboardLogger with ``purge_step``: a run resumed from a checkpoint at
     ``resume_frames`` drops the events an earlier process wrote after it, so no step appears
-    twice."""
+    twice. (Defined here, when it is used: this module imports no torch.)"""
+    from torchrl.record.loggers import TensorboardLogger
 
-    def __init__(self, exp_name: str, log_dir: str, resume_frames: int | None = None):
-        self._purge_step = None if resume_frames is None else resume_frames + 1
-        super().__init__(exp_name, log_dir=log_dir)
+    class PurgingTensorboardLogger(TensorboardLogger):
+        def _create_experiment(self):
+            from torch.utils.tensorboard import SummaryWriter
 
-    def _create_experiment(self):
-        from torch.utils.tensorboard import SummaryWriter
+            log_dir = os.path.join(self.log_dir, self.exp_name)
+            purge = None if resume_frames is None else resume_frames + 1
+            return SummaryWriter(log_dir=log_dir, purge_step=purge)
 
-        log_dir = os.path.join(self.log_dir, self.exp_name)
-        return SummaryWriter(log_dir=log_dir, purge_step=self._purge_step)
+    return PurgingTensorboardLogger(exp_name, log_dir=log_dir)
 
 
 def check_logger(backend: str, mode: str = "offline") -> None:

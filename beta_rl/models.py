@@ -10,6 +10,7 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import MLP
 
+from beta_rl.arguments import MODEL_OPTIONS, MODELS
 from beta_rl.errors import ConfigError
 
 __all__ = [
@@ -266,13 +267,6 @@ class Chain(nn.Sequential):
         for module in self[1:]:
             x = module(x)
         return x
-
-
-MODELS = ("mlp", "conv")
-
-
-#: The options of each model (``model_options``), as ``ConvEncoder`` takes them.
-MODEL_OPTIONS = {"mlp": (), "conv": ("channels", "kernels", "strides", "features")}
 
 
 class Networks:

@@ -45,7 +45,14 @@ from torchrl.data import Bounded, TensorSpec
 from torchrl.modules import ProbabilisticActor, TanhNormal, TruncatedNormal
 
 from beta_rl import checks
-from beta_rl.distributions import CLIP_MODES, BetaMixture, BoundedNormal, ScaledBeta
+from beta_rl.arguments import (
+    DEFAULT_COMPONENTS,
+    DIST_OPTIONS,
+    OPTIONS,
+    SIGMA_MODES,
+    check_dist_options,
+)
+from beta_rl.distributions import BetaMixture, BoundedNormal, ScaledBeta
 from beta_rl.errors import ConfigError
 from beta_rl.models import Chain
 
@@ -71,9 +78,6 @@ __all__ = [
     "check_dist",
 ]
 
-#: K of ``dist=beta_mixture`` when a config does not say (``conf/dist/beta_mixture.yaml``).
-DEFAULT_COMPONENTS = 2
-SIGMA_MODES = ("softplus", "tanh")
 #: Lower bound of σ for ``sigma=tanh`` (§4.2: "σ ranging from 1e-4 to h").
 SIGMA_MIN = 1e-4
 #: Added to the softplus variance so that σ never underflows to 0.
@@ -200,45 +204,6 @@ def sigma_offset(sigma: str, sigma_init: float | None, half_range: torch.Tensor)
     return torch.atanh(u).float()
 
 
-def _components(value: Any) -> int:
-    """``dist.components`` as a positive int, or a one-line ``ConfigError``."""
-    return checks.integer(1)("dist.components", value)
-
-
-# --- Options: what a ``dist`` may set beside its name -------------------------------------------
-
-
-def _sigma_init(value: Any, options: Mapping[str, Any]) -> Any:
-    """σ/h at a zero network output: > 0, and < 1 with ``sigma=tanh`` (its σ is at most h). The
-    bound that depends on the action range (tanh's σ ≥ 1e-4) is :func:`sigma_offset`'s."""
-    if value is None:
-        return None
-    high = 1.0 if options.get("sigma") == "tanh" else float("inf")
-    checks.number(0.0, high)("dist.sigma_init", value)
-    if value == high:
-        raise ConfigError(f"dist.sigma_init={value}: must be < 1 (σ/h) with sigma=tanh")
-    return value
-
-
-def _choice(key: str, allowed: tuple[str, ...]) -> Callable[[Any, Mapping[str, Any]], Any]:
-    check = checks.choice(*allowed)
-    return lambda value, options: check(f"dist.{key}", value)
-
-
-#: The options a family may read (:attr:`PolicyFamily.options`), by name: each one's check,
-#: ``(value, all options) -> value`` or a one-line ``ConfigError`` naming ``dist.<option>``.
-OPTIONS: dict[str, Callable[[Any, Mapping[str, Any]], Any]] = {
-    # §3.2's approach for a clipped Gaussian: "env" (1) or "action" (2).
-    "clip": _choice("clip", CLIP_MODES),
-    # σ² = h²·softplus (§4) or σ by tanh in [1e-4, h] (§4.2).
-    "sigma": _choice("sigma", SIGMA_MODES),
-    # σ/h at a zero network output; the head checks it against the action range (sigma_offset).
-    "sigma_init": _sigma_init,
-    # K of a mixture.
-    "components": lambda value, options: _components(value),
-}
-
-
 # --- Policy families: one per ``dist`` option --------------------------------------------------
 
 
@@ -296,15 +261,7 @@ class PolicyFamily:
         Raises:
             ConfigError: for an option this family does not read, or a bad value of one it does.
         """
-        for key, value in options.items():
-            if key not in self.options:
-                allowed = ", ".join(f"dist.{o}" for o in self.options) or "none"
-                raise ConfigError(
-                    f"dist.{key}={value}: dist={self.name} has no option {key}; "
-                    f"allowed options: {allowed}"
-                )
-        given = {k: v for k, v in options.items() if v is not None}
-        return {key: OPTIONS[key](value, given) for key, value in given.items()}
+        return check_dist_options(self.name, self.options, options)
 
 
 def _beta_head(low: torch.Tensor, high: torch.Tensor, options: Mapping[str, Any]) -> nn.Module:
@@ -333,7 +290,8 @@ def _pre_tanh_gaussian_head(
 
 def _mixture_outputs(options: Mapping[str, Any], action_dim: int) -> int:
     """``K·(1 + 2·d)``: K logits, then K·d α and K·d β pre-activations."""
-    return _components(options.get("components", DEFAULT_COMPONENTS)) * (1 + 2 * action_dim)
+    components = checks.integer(1)("dist.components", options.get("components", DEFAULT_COMPONENTS))
+    return components * (1 + 2 * action_dim)
 
 
 def _max_weight(batch: TensorDictBase) -> torch.Tensor:
@@ -344,7 +302,6 @@ def _max_weight(batch: TensorDictBase) -> torch.Tensor:
 _BETA_STATS = {"alpha": mean_of("alpha"), "beta": mean_of("beta")}
 _NORMAL_STATS = {"mu": mean_of("loc"), "sigma": mean_of("scale")}
 _NORMAL_ARGS = {"loc": "loc", "scale": "scale"}
-_SIGMA_OPTIONS = ("sigma", "sigma_init")
 
 #: Every policy family, by ``dist.name`` (the order of ``beta-rl --help`` and :data:`ALL_DISTS`).
 FAMILIES: dict[str, PolicyFamily] = {
@@ -365,7 +322,7 @@ FAMILIES: dict[str, PolicyFamily] = {
             head=_bounded_gaussian_head,
             arguments=_NORMAL_ARGS,
             statistics=_NORMAL_STATS,
-            options=("clip", *_SIGMA_OPTIONS),
+            options=DIST_OPTIONS["gaussian"],
             passed=("clip",),
         ),
         # Extra baselines: TorchRL's Gaussian squashed by tanh, and renormalized on the bounds.
@@ -375,7 +332,7 @@ FAMILIES: dict[str, PolicyFamily] = {
             head=_pre_tanh_gaussian_head,
             arguments=_NORMAL_ARGS,
             statistics=_NORMAL_STATS,
-            options=_SIGMA_OPTIONS,
+            options=DIST_OPTIONS["tanh_normal"],
         ),
         PolicyFamily(
             name="truncated_normal",
@@ -383,7 +340,7 @@ FAMILIES: dict[str, PolicyFamily] = {
             head=_bounded_gaussian_head,
             arguments=_NORMAL_ARGS,
             statistics=_NORMAL_STATS,
-            options=_SIGMA_OPTIONS,
+            options=DIST_OPTIONS["truncated_normal"],
         ),
         # A mixture of K Betas (Chapter 5's future work).
         PolicyFamily(
@@ -392,7 +349,7 @@ FAMILIES: dict[str, PolicyFamily] = {
             head=_mixture_head,
             arguments={"logits": "logits", "concentration1": "alpha", "concentration0": "beta"},
             statistics={**_BETA_STATS, "max_weight": _max_weight},
-            options=("components",),
+            options=DIST_OPTIONS["beta_mixture"],
             outputs=_mixture_outputs,
         ),
     )

@@ -12,18 +12,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
 from omegaconf import DictConfig
 
 from beta_rl import build, runlock
-from beta_rl.checkpoint import check_resumable, load_checkpoint, load_newest
 from beta_rl.errors import ConfigError
 from beta_rl.loggers import CSV_NAME, write_summary
 from beta_rl.threads import intra_op_threads, job_threads
-from beta_rl.trainers.common import GracefulStop, resolve_device
 
-__all__ = ["preflight", "resolve_device", "train", "validate"]
+# Nothing above imports torch: a bad value is one line before it is (preflight's validate).
+__all__ = ["preflight", "train", "validate"]
 
 
 def validate(cfg: DictConfig) -> None:
@@ -33,6 +30,9 @@ def validate(cfg: DictConfig) -> None:
 
 
 def seed_everything(seed: int) -> None:
+    import numpy as np
+    import torch
+
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -84,6 +84,8 @@ def preflight(cfg: DictConfig, run_dir: str | Path | None = None) -> dict[str, A
 
 
 def _checkpoint_to_resume(cfg: DictConfig, run_dir: str | Path | None) -> dict[str, Any] | None:
+    from beta_rl.checkpoint import check_resumable, load_checkpoint, load_newest
+
     resume = cfg.get("resume")
     state = None
     if resume == "auto":
@@ -128,6 +130,8 @@ def train(cfg: DictConfig, run_dir: str | Path, jobs: int = 1) -> dict[str, Any]
 def _train(
     cfg: DictConfig, run_dir: Path, state: dict[str, Any] | None, auto: bool, jobs: int
 ) -> dict[str, Any]:
+    from beta_rl.trainers.common import GracefulStop
+
     seed_everything(int(cfg.seed))
     name = f"{cfg.algo.name}-{cfg.dist.name}-{cfg.env.name}-s{cfg.seed}"
     resume_frames = int(state.get("frames", 0)) if state else None

@@ -11,6 +11,7 @@ import os
 import re
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -291,3 +292,51 @@ def test_a_requeued_slurm_job_continues_its_checkpoint_on_its_own(tmp_path, monk
     assert f"continuing from {tmp_path}/checkpoints/last.pt" in capsys.readouterr().err
     frames = [f for f, _ in read_metrics(tmp_path)["train/frames"]]
     assert frames == sorted(set(frames)) and frames[-1] == 800
+
+
+WORKERS_UNDER_FIRE = """
+import os, signal, threading, time
+from torch import nn
+from beta_rl.envs import EnvFactory
+from beta_rl.policies import make_actor
+from beta_rl.trainers.common import GracefulStop, make_collector
+
+task = EnvFactory("Pendulum-v1")
+probe = task(1)
+actor = make_actor(nn.Linear(3, 2), probe.action_spec_unbatched, "beta")
+firing = True
+
+def fire():  # SIGTERM to the whole group, as SLURM and Ctrl-C signal every process
+    while firing:
+        os.killpg(os.getpgid(0), signal.SIGTERM)
+        time.sleep(0.02)
+
+with GracefulStop() as stop:
+    shooter = threading.Thread(target=fire)
+    shooter.start()
+    try:
+        collector = make_collector(task, actor, workers=2, envs_per_worker=1,
+                                   frames_per_batch=20, total_frames=40, seed=0)
+    finally:
+        firing = False
+        shooter.join()
+    batch = next(iter(collector))
+    collector.shutdown()
+    print("RESULT", stop.requested, batch.numel())
+"""
+
+
+def test_workers_started_under_a_rain_of_signals_live_and_the_learner_keeps_the_stop(tmp_path):
+    """Collector workers ignore the stop signals from their first moment (they are started with
+    the signals ignored, which a spawned process keeps through exec): signalled all through
+    their start-up, they still collect, and the learner has recorded the stop."""
+    result = subprocess.run(
+        [sys.executable, "-c", WORKERS_UNDER_FIRE],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        start_new_session=True,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.splitlines()[-1] == "RESULT True 20", result.stderr[-3000:]

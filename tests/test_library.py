@@ -16,6 +16,7 @@ import torch
 from omegaconf import OmegaConf
 
 from beta_rl import ACER, PPO, TRPO, ActorCritic, make_env
+from beta_rl.arguments import ALGORITHMS, DIST_OPTIONS, MODEL_OPTIONS
 from beta_rl.build import CONFIG_KEYS, NOT_ARGUMENTS
 from beta_rl.checks import ArgumentError
 from beta_rl.errors import ConfigError
@@ -62,6 +63,49 @@ def test_the_class_defaults_are_the_configs(name):
         assert default == value, f"{cls.__name__}({argument}={default!r}), {key}: {value!r}"
         seen.add(argument)
     assert set(params) == seen, f"arguments without a config key: {set(params) - seen}"
+    assert cls.ARGS is ALGORITHMS[name].checks and set(cls.ARGS) == set(params)
+    assert ALGORITHMS[name].target == f"{cls.__module__}.{cls.__name__}" == algo["_target_"]
+
+
+def test_the_light_tables_are_the_classes():
+    from beta_rl.models import MODEL_OPTIONS as NETWORKS
+    from beta_rl.policies import FAMILIES
+
+    assert {name: f.options for name, f in FAMILIES.items()} == DIST_OPTIONS
+    assert NETWORKS is MODEL_OPTIONS
+
+
+def test_a_bad_value_is_found_without_importing_torch():
+    """The CLI's check of a config (beta_rl.train.validate, as preflight runs it first) reads
+    the built-in classes' checks from beta_rl.arguments: one line, before torch is imported."""
+    code = (
+        "import sys\n"
+        "from hydra import compose, initialize_config_module\n"
+        "def compose_config(*overrides):\n"
+        "    with initialize_config_module('beta_rl.conf', version_base=None):\n"
+        "        return compose('config', list(overrides))\n"
+        "from beta_rl.errors import ConfigError\n"
+        "from beta_rl.train import validate\n"
+        "for case in [['seed=abc'], ['algo=ppo', 'algo.gamma=2'], ['dist=gaussian',\n"
+        "             'dist.clip=x'], ['algo=acer', 'replay_ratio=-1'], ['algo=ac', 'env=atv']]:\n"
+        "    try:\n"
+        "        validate(compose_config(*case))\n"
+        "    except ConfigError as err:\n"
+        "        print(str(err).split(':')[0])\n"
+        "print('torch' in sys.modules)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split("\n")[:-1] == [
+        "seed=abc",
+        "algo.gamma=2",
+        "dist.clip=x; allowed",
+        "replay_ratio=-1",
+        "algo=ac with env=atv",
+        "False",
+    ]
 
 
 def test_the_minimal_python_use_learns_evaluates_saves_and_loads(tmp_path):

@@ -51,6 +51,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from beta_rl.arguments import OFFROAD_ID
 from beta_rl.envs.terrain import (
     TerrainConfig,
     load_map,
@@ -67,7 +68,7 @@ from beta_rl.threads import one_thread
 
 __all__ = ["GYM_ID", "MapBank", "OffRoadEnv", "OffRoadGymEnv", "OffRoadSim", "render_frame"]
 
-GYM_ID = "beta_rl/OffRoad-v0"
+GYM_ID = OFFROAD_ID
 _KMH = 1 / 3.6
 
 

@@ -39,8 +39,8 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 
 from beta_rl import checks
+from beta_rl.arguments import ALGORITHMS
 from beta_rl.checkpoint import rng_state, safe_load, set_rng_state
-from beta_rl.errors import ConfigError
 from beta_rl.models import RunningNorm
 from beta_rl.objectives.acer import OUT_KEYS, ACERLoss
 from beta_rl.policies import action_bounds, param_keys
@@ -312,37 +312,7 @@ class ACER(Algorithm):
     threads: ClassVar[int | None] = 1
 
     name: ClassVar[str] = "acer"
-    ARGS: ClassVar[dict[str, checks.Check]] = {
-        "num_workers": checks.workers,
-        "segment_length": checks.integer(1),
-        "segments_per_update": checks.integer(1),
-        "buffer_frames": checks.integer(1),
-        "replay_start_frames": checks.integer(0),
-        "replay_ratio": checks.number(0.0, open_low=False),
-        "lr": checks.number(0.0),
-        "gamma": checks.number(0.0, 1.0),
-        "lmbda": checks.number(0.0, 1.0, open_low=False),
-        "truncation": checks.number(0.0),
-        "delta": checks.number(0.0),
-        "sdn_samples": checks.integer(1),
-        "average_decay": checks.number(0.0, 1.0, open_low=False),
-        "entropy_coeff": checks.number(0.0, open_low=False),
-        "use_opc": checks.boolean,
-        "max_grad_norm": checks.number(0.0),
-        "hidden": checks.sizes,
-        "compile": checks.boolean,
-        "learners": checks.integer(1),
-        "checkpoint_replay_mb": checks.number(0.0, open_low=False),
-    }
-
-    @classmethod
-    def check_setting(cls, dist: str, env_id: str) -> None:
-        if dist == "beta_mixture":
-            raise ConfigError(
-                "algo=acer with dist=beta_mixture: ACER's trust region works on the gradients of "
-                "the exact KL with respect to the distribution statistics, and a Beta mixture has "
-                "only a bound on its KL; allowed with dist=beta_mixture: algo=ac, algo=trpo"
-            )
+    ARGS: ClassVar[dict[str, checks.Check]] = ALGORITHMS["acer"].checks
 
     def __init__(
         self,

@@ -21,9 +21,8 @@ from torchrl.collectors import Collector
 from torchrl.modules import ValueOperator
 
 from beta_rl import checks
+from beta_rl.arguments import ALGORITHMS
 from beta_rl.envs import observation_samples
-from beta_rl.envs.offroad import GYM_ID as OFFROAD_ID
-from beta_rl.errors import ConfigError
 from beta_rl.models import RBFFeatures, linear_readout
 from beta_rl.objectives import ActorCriticLoss
 from beta_rl.policies import head_size, make_actor
@@ -83,25 +82,7 @@ class ActorCritic(Algorithm):
 
     uses_model: ClassVar[bool] = False
     name: ClassVar[str] = "ac"
-    ARGS: ClassVar[dict[str, checks.Check]] = {
-        "gamma": checks.number(0.0, 1.0),
-        "entropy_coeff": checks.number(0.0, open_low=False),
-        "lr_actor": checks.number(0.0),
-        "lr_critic": checks.number(0.0),
-        "max_grad_norm": checks.number(0.0),
-        "normalize_advantage": checks.boolean,
-        "rbf_components": checks.integer(1),
-        "rbf_bandwidths": checks.positive_numbers,
-        "rbf_samples": checks.integer(2),
-    }
-
-    @classmethod
-    def check_setting(cls, dist: str, env_id: str) -> None:
-        if env_id == OFFROAD_ID:
-            raise ConfigError(
-                "algo=ac with env=atv: the §4.1 actor-critic uses RBF features of a state vector "
-                "and cannot read the local map; allowed with env=atv: algo=trpo, algo=acer"
-            )
+    ARGS: ClassVar[dict[str, checks.Check]] = ALGORITHMS["ac"].checks
 
     def __init__(
         self,

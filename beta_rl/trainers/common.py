@@ -13,6 +13,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
 from functools import partial
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
@@ -141,17 +142,37 @@ class GracefulStop:
 @contextmanager
 def _signals_blocked():
     """Block the stop signals (:func:`_worker_signals`) in this thread while collector workers
-    start: the processes it starts inherit the mask (through fork and exec), so a Ctrl-C during
-    their start-up (imports, env construction) does not kill them, nor multiprocessing's
-    resource tracker started with them; a signal sent meanwhile to this process stays pending
-    and reaches :class:`GracefulStop` once unblocked."""
+    start, and ignore them for the moment each one is started (``Process.start``: the fork and
+    exec). A process started so keeps the ignored signals through exec (a spawned one keeps no
+    mask), so a Ctrl-C during its start-up (the interpreter, the imports, the env) does not kill
+    it. In this process a signal sent meanwhile stays pending and reaches
+    :class:`GracefulStop` once unblocked (one pending as a process starts is raised again)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, _worker_signals())
+    signals = _worker_signals()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    start = BaseProcess.start
+
+    def start_ignoring(process: BaseProcess) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            start(process)
+            return
+        pending = signal.sigpending() & set(signals)  # setting SIG_IGN discards these
+        handlers = {signum: signal.signal(signum, signal.SIG_IGN) for signum in signals}
+        try:
+            start(process)
+        finally:
+            for signum, handler in handlers.items():
+                signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+            for signum in pending:
+                signal.pthread_kill(threading.get_ident(), signum)  # pending again
+
+    BaseProcess.start = start_ignoring  # for the processes TorchRL's collector starts
     try:
         yield
     finally:
+        BaseProcess.start = start
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 

@@ -31,6 +31,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from beta_rl import checks
+from beta_rl.arguments import ALGORITHMS
 from beta_rl.checkpoint import (
     LAST,
     load_checkpoint,
@@ -185,7 +186,10 @@ class Algorithm:
     @classmethod
     def check_setting(cls, dist: str, env_id: str) -> None:
         """Refuse a distribution or a task this algorithm cannot serve (a one-line
-        ``ConfigError``), before anything is built."""
+        ``ConfigError``), before anything is built (:data:`~beta_rl.arguments.ALGORITHMS`)."""
+        known = ALGORITHMS.get(cls.name)
+        if known is not None:
+            known.refuse(dist, env_id)
 
     @classmethod
     def check_task(cls, env: EnvBase, model: str = "mlp", model_options=None) -> None:

@@ -50,6 +50,7 @@ from torchrl.objectives.utils import _clip_value_loss, distance_loss
 from torchrl.objectives.value import GAE
 
 from beta_rl import checks
+from beta_rl.arguments import ALGORITHMS
 from beta_rl.distributions import policy_entropy, policy_kl
 from beta_rl.trainers.loop import Algorithm, Metrics, own_args
 
@@ -305,25 +306,7 @@ class PPO(Algorithm):
     # collector (as for ACER, benchmarks/RESULTS.md).
     threads: ClassVar[int | None] = 1
     name: ClassVar[str] = "ppo"
-    ARGS: ClassVar[dict[str, checks.Check]] = {
-        "num_workers": checks.workers,
-        "frames_per_batch": checks.integer(1),
-        "epochs": checks.integer(1),
-        "minibatch_size": checks.integer(1),
-        "lr": checks.number(0.0),
-        "anneal_lr": checks.boolean,
-        "gamma": checks.number(0.0, 1.0),
-        "lmbda": checks.number(0.0, 1.0, open_low=False),
-        "clip_epsilon": checks.number(0.0),
-        "normalize_advantage": checks.boolean,
-        "entropy_coeff": checks.number(0.0, open_low=False),
-        "critic_coeff": checks.number(0.0),
-        "loss_critic_type": checks.choice("l2", "smooth_l1", "l1"),
-        "clip_value": checks.optional(checks.number(0.0)),
-        "max_grad_norm": checks.number(0.0),
-        "hidden": checks.sizes,
-        "compile": checks.boolean,
-    }
+    ARGS: ClassVar[dict[str, checks.Check]] = ALGORITHMS["ppo"].checks
 
     def __init__(
         self,

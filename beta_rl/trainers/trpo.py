@@ -15,6 +15,7 @@ from typing import Any, ClassVar
 import torch
 
 from beta_rl import checks
+from beta_rl.arguments import ALGORITHMS
 from beta_rl.objectives.trpo import TRPOLoss
 from beta_rl.trainers.loop import Algorithm, Metrics, own_args
 
@@ -44,22 +45,7 @@ class TRPO(Algorithm):
     """
 
     name: ClassVar[str] = "trpo"
-    ARGS: ClassVar[dict[str, checks.Check]] = {
-        "num_workers": checks.workers,
-        "frames_per_batch": checks.integer(1),
-        "max_kl": checks.number(0.0),
-        "cg_iters": checks.integer(1),
-        "cg_damping": checks.number(0.0),
-        "max_backtracks": checks.integer(1),
-        "accept_ratio": checks.number(0.0, open_low=False),
-        "gamma": checks.number(0.0, 1.0),
-        "lmbda": checks.number(0.0, 1.0, open_low=False),
-        "entropy_coeff": checks.number(0.0, open_low=False),
-        "hidden": checks.sizes,
-        "lr_critic": checks.number(0.0),
-        "critic_epochs": checks.integer(1),
-        "critic_minibatch": checks.integer(1),
-    }
+    ARGS: ClassVar[dict[str, checks.Check]] = ALGORITHMS["trpo"].checks
 
     def __init__(
         self,
