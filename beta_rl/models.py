@@ -263,8 +263,9 @@ class Chain(nn.Sequential):
     """``nn.Sequential`` whose first module takes several inputs (one per observation key)."""
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        x = self[0](*inputs)
-        for module in self[1:]:
+        modules = iter(self._modules.values())  # not self[1:]: that builds a Sequential per call
+        x = next(modules)(*inputs)
+        for module in modules:
             x = module(x)
         return x
 
