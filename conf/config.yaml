@@ -1,10 +1,10 @@
 # beta-rl's root config. Every option group has its own folder; `beta-rl GROUP=OPTION` picks one.
 defaults:
-  - algo: ac          # ac (thesis §4.1) | trpo (§4.2, on-policy) | acer (§4.2, off-policy)
-  - dist: beta        # beta | gaussian | tanh_normal | truncated_normal
+  - algo: ac          # ac (thesis §4.1) | trpo (§4.2, on-policy) | acer (§4.2, off-policy) | ppo
+  - dist: beta        # beta | gaussian | tanh_normal | truncated_normal | beta_mixture
   - model: mlp        # mlp | conv (the networks' observation input; env=atv picks conv)
   - env: pendulum     # pendulum | mountaincar | inverted_pendulum | inverted_double_pendulum |
-                      # humanoid | hopper | halfcheetah | walker2d | ant | atv
+                      # humanoid | hopper | halfcheetah | walker2d | ant | swimmer | reacher | atv
   - logger: wandb     # wandb (offline) | csv | tensorboard | none
   # Settings of one algorithm for one task or one distribution, if any: TRPO's batch per task
   # (algo_env/trpo_<env>.yaml), ACER's Gaussian σ (algo_dist/acer_<dist>.yaml).
