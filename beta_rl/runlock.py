@@ -29,6 +29,9 @@ REQUEUE_WAIT_S = 300.0  # a requeued job waits this long for its old instance to
 # A holder that died (SIGKILL) may leave its worker processes holding the inherited lock for the
 # moments they take to notice and exit: its successor waits this long for them.
 ORPHAN_WAIT_S = 60.0
+# A holder writes its name into the lock file once its preflight has passed: a run that finds the
+# lock taken and the file still empty waits this long for the name, to say who holds it.
+ANNOUNCE_WAIT_S = 10.0
 
 _held: dict[Path, int] = {}  # run directory → the open lock file's descriptor, in this process
 
@@ -92,7 +95,9 @@ def acquire(run_dir: str | Path, wait_s: float | None = None) -> bool:
                 break
             except BlockingIOError:
                 info = holder(run_dir)
+                now = time.monotonic()
                 if deadline is None:
+                    first = now
                     job = os.environ.get("SLURM_JOB_ID")
                     same_job = job is not None and str(info.get("slurm_job")) == job
                     if wait_s is not None:
@@ -101,13 +106,14 @@ def acquire(run_dir: str | Path, wait_s: float | None = None) -> bool:
                         limit = REQUEUE_WAIT_S
                     else:
                         limit = ORPHAN_WAIT_S if _dead_here(info) else 0.0
-                    deadline = time.monotonic() + limit
-                if time.monotonic() >= deadline:
+                    deadline = now + limit
+                unnamed = not info and now < first + ANNOUNCE_WAIT_S  # its preflight is running
+                if now >= deadline and not unnamed:
                     raise RunDirLocked(
                         f"hydra.run.dir={run_dir}: in use by {_describe(info)}; allowed: one run "
                         "per run directory (wait for it, stop it, or choose another directory)"
                     ) from None
-                time.sleep(0.5)
+                time.sleep(0.2 if unnamed else 0.5)
     except BaseException:
         os.close(fd)
         if created:
