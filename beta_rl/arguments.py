@@ -13,6 +13,7 @@ is one line at once.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,6 +35,7 @@ __all__ = [
     "WANDB_MODES",
     "AlgorithmArguments",
     "check_dist_options",
+    "device_name",
 ]
 
 OFFROAD_ID = "beta_rl/OffRoad-v0"  # the ATV task's gymnasium id
@@ -101,6 +103,18 @@ def check_dist_options(
             )
     given = {k: v for k, v in options.items() if v is not None}
     return {key: OPTIONS[key](value, given) for key, value in given.items()}
+
+
+# -- the device ---------------------------------------------------------------------------------
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
+
+
+def device_name(value: Any) -> str:
+    """A device's name as the algorithms take it: ``auto``, ``cpu``, ``cuda``, ``cuda:N`` or
+    ``mps`` (whether it exists here is torch's answer, ``resolve_device``'s)."""
+    if not isinstance(value, str) or not _DEVICE.match(value):
+        raise ConfigError(f"device={value}; allowed: auto, cpu, cuda, cuda:N, mps")
+    return value
 
 
 # -- the networks and the loggers ---------------------------------------------------------------

@@ -26,7 +26,6 @@ built or written, and names the config key in its one-line errors (``algo.gamma=
 from __future__ import annotations
 
 import inspect
-import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,7 +33,14 @@ from typing import TYPE_CHECKING, Any
 from omegaconf import DictConfig, OmegaConf
 
 from beta_rl import checks
-from beta_rl.arguments import ALGORITHMS, DIST_OPTIONS, LOGGERS, MODELS, check_dist_options
+from beta_rl.arguments import (
+    ALGORITHMS,
+    DIST_OPTIONS,
+    LOGGERS,
+    MODELS,
+    check_dist_options,
+    device_name,
+)
 from beta_rl.errors import ConfigError
 from beta_rl.threads import job_threads
 
@@ -47,6 +53,7 @@ __all__ = [
     "algorithm",
     "algorithm_args",
     "algorithm_class",
+    "check_logger_settings",
     "check_task",
     "env_factory",
     "from_checkpoint",
@@ -70,7 +77,6 @@ NOT_ARGUMENTS = ("name", "_target_", "envs_per_worker", "num_envs", "rbf")
 _MISSING = object()
 #: The built-in algorithms by ``algo._target_``: their checks without importing their classes.
 _KNOWN = {a.target: a for a in ALGORITHMS.values()}
-_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
 
 def plain(node: Any) -> Any:
@@ -209,9 +215,7 @@ def validate(cfg: DictConfig) -> None:
     for name in ("total_frames", "log_interval_frames", "eval_interval_frames", "eval_episodes"):
         checks.integer(1)(rename[name], settings[name])
     job_threads(_get(cfg, "threads"))
-    device = _get(cfg, "device")
-    if not isinstance(device, str) or not _DEVICE.match(device):
-        raise ConfigError(f"device={device}; allowed: auto, cpu, cuda, cuda:N, mps")
+    device = device_name(_get(cfg, "device"))
     if device not in ("auto", "cpu"):  # whether it exists here: torch's answer
         from beta_rl.trainers.common import resolve_device
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import signal
 import sys
 import threading
@@ -28,6 +27,7 @@ from torchrl.modules import ValueOperator
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
+from beta_rl.arguments import device_name
 from beta_rl.envs import EnvFactory
 from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 from beta_rl.models import Networks
@@ -303,15 +303,11 @@ def diverged(what: str, iteration: int, checkpoint: Path | None = None) -> Train
     )
 
 
-_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
-
-
 def resolve_device(name: str | torch.device) -> torch.device:
     """``auto`` → CUDA when available, else CPU; an explicit device must exist."""
     if isinstance(name, torch.device):
         return name
-    if not isinstance(name, str) or not _DEVICE.match(name):
-        raise ConfigError(f"device={name}; allowed: auto, cpu, cuda, cuda:N, mps")
+    device_name(name)
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():

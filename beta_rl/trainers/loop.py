@@ -164,7 +164,6 @@ class Algorithm:
         self.total_frames = 0
         #: What checkpoints hold as ``config`` (the CLI: the whole run config).
         self.config: dict[str, Any] = {
-            "algorithm": type(self).__name__,
             "env": {"id": self.env.id, "kwargs": dict(self.env.kwargs), "envs": self.env.envs},
             "dist": {"name": dist, **self.dist_options},
             "model": {"name": model, **self.model_options},
