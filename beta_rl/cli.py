@@ -26,8 +26,10 @@ that a signal at any moment of start-up is one line rather than a traceback.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
+import threading
 
 from beta_rl.errors import Interrupted  # the standard library only (beta_rl/__init__.py)
 
@@ -40,10 +42,30 @@ def _interrupt(signum: int, frame: object) -> None:
     raise Interrupted(signum)
 
 
+def _raised_again(hook):  # noqa: ANN001, ANN202 (sys.unraisablehook's type is private)
+    """``sys.unraisablehook`` for start-up: an :class:`Interrupted` raised where Python ignores
+    exceptions (a weakref callback such as the import system's module-lock one, a ``__del__``)
+    is not printed but delivered again a moment later, from a timer thread, so that the handler
+    raises it in the main thread's own code; anything else goes to ``hook``."""
+
+    def handle(unraisable) -> None:  # noqa: ANN001
+        err = unraisable.exc_value
+        if isinstance(err, Interrupted):
+            again = threading.Timer(0.01, os.kill, (os.getpid(), err.signum))
+            again.daemon = True
+            again.start()
+            return
+        hook(unraisable)
+
+    return handle
+
+
 def main() -> None:
     """Console-script entry point: :func:`beta_rl.app.main` with SIGINT and SIGTERM stopping at
     once (training installs its own graceful handlers for its duration)."""
     previous = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
+    hook = sys.unraisablehook
+    sys.unraisablehook = _raised_again(hook)
     try:
         from beta_rl import app
 
@@ -56,6 +78,7 @@ def main() -> None:
         )
         sys.exit(128 + signum)
     finally:
+        sys.unraisablehook = hook
         for signum, handler in previous.items():
             signal.signal(signum, signal.SIG_DFL if handler is None else handler)
 

@@ -149,6 +149,34 @@ def test_a_signal_at_any_moment_of_start_up_is_one_line_and_128_plus_the_signal(
         assert len(lines) == 1, err[-3000:]
 
 
+def test_a_signal_where_python_ignores_exceptions_still_stops_start_up_in_one_line():
+    """The handler's exception raised inside a ``__del__`` (as inside the import system's
+    module-lock weakref callback, which make test saw once) is ignored by Python: the CLI raises
+    it again in the main code rather than printing "Exception ignored" and training on."""
+    code = (
+        "import os, signal, sys, time, types\n"
+        "import beta_rl, beta_rl.cli as cli\n"
+        "class Dying:\n"
+        "    def __del__(self):\n"
+        "        os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        time.sleep(1)  # the handler raises here, inside __del__\n"
+        "def main():\n"
+        "    Dying()\n"
+        "    time.sleep(5)\n"
+        "    print('not stopped')\n"
+        "app = types.ModuleType('beta_rl.app')\n"
+        "app.main = main\n"
+        "sys.modules['beta_rl.app'] = beta_rl.app = app\n"
+        "cli.main()\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 128 + signal.SIGTERM, done.stdout + done.stderr
+    assert done.stdout == ""
+    assert done.stderr == "beta-rl: stopped by SIGTERM before training began\n"
+
+
 def test_threads_auto_is_the_jobs_share_of_the_cores(monkeypatch):
     monkeypatch.setenv("SLURM_CPUS_PER_TASK", "8")  # the cores this job may use
     monkeypatch.setattr(os, "getloadavg", lambda: (0.2, 0.0, 0.0))  # a quiet machine
