@@ -38,7 +38,14 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import InteractionType, TensorDictModule
+from tensordict.nn import (
+    InteractionType,
+    ProbabilisticTensorDictModule,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+    interaction_type,
+)
 from torch import nn
 from torch.nn import functional as F
 from torchrl.data import Bounded, TensorSpec
@@ -67,6 +74,7 @@ __all__ = [
     "BetaMixtureHead",
     "GaussianHead",
     "PolicyFamily",
+    "SamplingPolicy",
     "action_bounds",
     "head_size",
     "make_actor",
@@ -484,3 +492,63 @@ def make_actor(
         default_interaction_type=InteractionType.RANDOM,
         cache_dist=False,
     )
+
+
+class SamplingPolicy(TensorDictModuleBase):
+    """What ``actor`` (from :func:`make_actor`) writes when it samples, computed with one call of
+    its network and none of TorchRL's per-call TensorDict machinery: the collectors' policy. A
+    collector steps the policy once per batched env step, where that machinery cost more than
+    the network (0.3-1 ms a call, benchmarks/RESULTS.md). It writes the same entries (the
+    parameter keys, ``action`` and its log-prob), drawn the same way: the distribution's
+    ``rsample_and_log_prob`` (``sample_and_log_prob``) where it has one, else ``rsample()``
+    (``sample()``) and ``log_prob``, as ``ProbabilisticTensorDictModule`` does, so that a seed
+    gives the actor's draws. Under any exploration type other than ``RANDOM`` it calls
+    ``actor``. The actor is its only submodule: the parameters, their state dict and the
+    collectors' weight updates are the actor's.
+    """
+
+    def __init__(self, actor: ProbabilisticActor) -> None:
+        super().__init__()
+        nets = [
+            m
+            for m in actor.modules()
+            if isinstance(m, TensorDictModule)
+            and not isinstance(m, (ProbabilisticTensorDictModule, TensorDictSequential))
+        ]
+        dists = [m for m in actor.modules() if isinstance(m, ProbabilisticTensorDictModule)]
+        if len(nets) != 1 or len(dists) != 1:
+            raise ValueError("SamplingPolicy: an actor of make_actor's layout is needed")
+        net, dist = nets[0], dists[0]
+        self.actor = actor
+        object.__setattr__(self, "_network", net.module)  # inside actor: not a second submodule
+        self.in_keys = list(net.in_keys)
+        self._param_keys = list(net.out_keys)
+        self._arguments = [
+            (name, self._param_keys.index(key))
+            for name, key in zip(dist.dist_keys, dist.in_keys, strict=True)
+        ]
+        self._dist_class = dist.distribution_class
+        self._dist_kwargs = dict(dist.distribution_kwargs or {})
+        (self._action_key,) = dist.dist_sample_keys
+        self._log_prob_key = dist.log_prob_key
+        self.out_keys = [*self._param_keys, self._action_key, self._log_prob_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if (interaction_type() or InteractionType.RANDOM) is not InteractionType.RANDOM:
+            return self.actor(tensordict)
+        out = self._network(*(tensordict.get(key) for key in self.in_keys))
+        out = out if isinstance(out, tuple) else (out,)
+        dist = self._dist_class(
+            **{name: out[i] for name, i in self._arguments}, **self._dist_kwargs
+        )
+        joint = "rsample_and_log_prob" if dist.has_rsample else "sample_and_log_prob"
+        if callable(getattr(type(dist), joint, None)):
+            action, log_prob = getattr(dist, joint)(torch.Size(()))
+        else:
+            action = dist.rsample() if dist.has_rsample else dist.sample()
+            log_prob = dist.log_prob(action)
+        for key, value in zip(self._param_keys, out, strict=True):
+            tensordict.set(key, value)
+        tensordict.set(self._action_key, action)
+        tensordict.set(self._log_prob_key, log_prob)
+        return tensordict

@@ -15,7 +15,9 @@ from beta_rl.distributions import BoundedNormal, ScaledBeta
 from beta_rl.errors import ConfigError
 from beta_rl.models import RBFFeatures
 from beta_rl.policies import (
+    ALL_DISTS,
     DISTS,
+    SamplingPolicy,
     BetaHead,
     GaussianHead,
     PolicyFamily,
@@ -57,6 +59,37 @@ def test_actor_outputs_parameters_actions_and_log_prob(dist, dim):
     rebuilt = actor.get_dist(td.select(*keys, "observation"))
     torch.testing.assert_close(rebuilt.log_prob(td["action"]), td["action_log_prob"])
     assert torch.isfinite(td["action_log_prob"]).all()
+
+
+@pytest.mark.parametrize("dist", ALL_DISTS)
+def test_the_collectors_sampling_policy_draws_what_the_actor_draws(dist):
+    """SamplingPolicy (the collectors' policy) writes the actor's entries with the actor's
+    draws for a seed, and under DETERMINISTIC is the actor (the mean)."""
+    torch.manual_seed(0)
+    actor = make_actor(
+        nn.Linear(5, head_size(dist, 3, {"components": 2})),
+        spec(3),
+        dist,
+        **({"components": 2} if dist == "beta_mixture" else {}),
+    )
+    policy = SamplingPolicy(actor)
+    assert list(policy.parameters()) == list(actor.parameters())
+    assert set(policy.state_dict()) == {f"actor.{k}" for k in actor.state_dict()}
+    td = obs()
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        want = actor(td.clone())
+        torch.manual_seed(seed)
+        got = policy(td.clone())
+        assert set(got.keys()) == set(want.keys())
+        for key in want.keys():
+            assert torch.equal(got[key], want[key]), key
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        torch.testing.assert_close(policy(td.clone())["action"], actor(td.clone())["action"])
+        torch.manual_seed(3)
+        a = policy(td.clone())["action"]
+        torch.manual_seed(4)
+        torch.testing.assert_close(policy(td.clone())["action"], a)  # no draw
 
 
 def test_beta_head_is_softplus_plus_one():

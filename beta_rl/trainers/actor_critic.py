@@ -25,7 +25,7 @@ from beta_rl.arguments import ALGORITHMS
 from beta_rl.envs import observation_samples
 from beta_rl.models import RBFFeatures, linear_readout
 from beta_rl.objectives import ActorCriticLoss
-from beta_rl.policies import head_size, make_actor
+from beta_rl.policies import SamplingPolicy, head_size, make_actor
 from beta_rl.trainers.loop import Algorithm, Metrics, own_args
 
 __all__ = ["ActorCritic", "build"]
@@ -140,7 +140,7 @@ class ActorCritic(Algorithm):
         """A collector in this process over the copies built (and seeded) in ``__init__``."""
         return Collector(
             self.collect_env,
-            self.actor,
+            SamplingPolicy(self.actor),
             frames_per_batch=self.frames_per_batch,
             total_frames=total_frames,
             env_device="cpu",

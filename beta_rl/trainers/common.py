@@ -23,7 +23,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
-from torchrl.modules import ValueOperator
+from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
@@ -31,7 +31,7 @@ from beta_rl.arguments import device_name
 from beta_rl.envs import EnvFactory
 from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 from beta_rl.models import Networks
-from beta_rl.policies import head_size, make_actor, policy_family
+from beta_rl.policies import SamplingPolicy, head_size, make_actor, policy_family
 from beta_rl.threads import available_cores
 
 __all__ = [
@@ -345,6 +345,7 @@ def make_collector(
     :class:`GracefulStop` decides the stop, and ``shutdown()`` ends them.
     """
     learner = os.getpid()
+    policy = SamplingPolicy(policy) if isinstance(policy, ProbabilisticActor) else policy
     factories = [
         partial(_worker_env, factory, envs_per_worker, seed + 1000 * (w + 1), learner)
         for w in range(workers)

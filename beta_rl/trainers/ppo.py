@@ -312,7 +312,7 @@ class PPO(Algorithm):
         self,
         env,
         *,
-        num_workers: int | str = 1,
+        num_workers: int | str = 2,
         frames_per_batch: int = 2048,
         epochs: int = 10,
         minibatch_size: int = 64,

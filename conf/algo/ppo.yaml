@@ -3,10 +3,13 @@
 # which agree on every number below unless a comment says otherwise.
 name: ppo
 _target_: beta_rl.trainers.ppo.PPO  # the trainer (beta_rl.trainers.loop.Algorithm)
-num_workers: 1          # collector processes (auto: one per CPU core). 1: the collector runs in
-                        # this process; PPO's 10 epochs, not the env, take most of the time
-envs_per_worker: 8      # copies of the task per worker, stepped as one batched env (this
-                        # project's choice; CleanRL and SB3: 1 env of 2048 steps)
+num_workers: 2          # collector processes (auto: one per CPU core; 1: the collector runs in
+                        # this process); a sweep that fills the cores runs faster with 1
+envs_per_worker: 8      # copies of the task per worker, stepped as one batched env: 16 in all,
+                        # 128 steps each per batch (this project's choice; CleanRL and SB3: 1 env
+                        # of 2048 steps, Tianshou 64 envs). The policy's and TorchRL's cost per
+                        # batched step is shared by the copies: 2 x 8 collects a batch in about 45%
+                        # of the time of 1 x 8 (benchmarks/RESULTS.md)
 frames_per_batch: 2048  # frames per collected batch (CleanRL num_steps, SB3 n_steps)
 epochs: 10              # passes over each batch (CleanRL update_epochs, SB3 n_epochs)
 minibatch_size: 64      # (SB3 batch_size; CleanRL 2048 / num_minibatches 32)
