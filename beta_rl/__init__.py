@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import os
 import sys
 from collections.abc import Callable
 from types import ModuleType
@@ -120,6 +121,38 @@ def _register_offroad(gym: ModuleType) -> None:
 
 
 when_imported("gymnasium", _register_offroad)
+
+
+class _GlfwLibrary:
+    """Names glfw's own bundled library in ``PYGLFW_LIBRARY`` when glfw is about to be imported
+    (a user's own value, or ``MUJOCO_GL=glfw``, wins). MuJoCo and gymnasium's MuJoCo envs import
+    glfw even when rendering through EGL, and glfw, to pick a library, starts ``python -c`` once
+    per candidate to read its version: a Python start-up for every process that imports it (the
+    learner, each collector worker), and a child that a Ctrl-C during start-up interrupts with
+    a traceback. Set only if that library loads; the variable reaches the workers too."""
+
+    def find_spec(self, fullname: str, path=None, target=None) -> None:
+        if fullname != "glfw":
+            return None
+        sys.meta_path.remove(self)
+        if os.environ.get("MUJOCO_GL", "").lower() == "glfw" or os.environ.get("PYGLFW_LIBRARY"):
+            return None
+        import ctypes
+
+        for entry in sys.path:
+            library = os.path.join(entry or ".", "glfw", "x11", "libglfw.so")
+            if os.path.isfile(library):
+                try:
+                    ctypes.CDLL(library)
+                except OSError:
+                    continue
+                os.environ["PYGLFW_LIBRARY"] = library
+                break
+        return None
+
+
+if "glfw" not in sys.modules:
+    sys.meta_path.insert(0, _GlfwLibrary())
 
 
 def _loguniform(low: float, high: float, seed: int) -> float:
