@@ -20,6 +20,7 @@ DISTS = ["beta", "gaussian", "tanh_normal", "truncated_normal", "beta_mixture"]
 TINY = (
     "algo=ppo",
     "logger=none",
+    "algo.num_workers=1",  # in this process: these tests are about the update (workers: TRPO's)
     "algo.envs_per_worker=2",
     "algo.frames_per_batch=64",
     "algo.minibatch_size=32",
