@@ -164,6 +164,38 @@ def test_joblib_multirun_runs_jobs_in_parallel_processes(tmp_path):
 
 
 @pytest.mark.slow
+def test_joblib_jobs_start_collector_worker_processes(tmp_path):
+    """A joblib job runs in a loky worker, whose global start method is loky's; the jobs'
+    collectors (2 worker processes each, PPO's default) start them with spawn all the same (loky's
+    pickler cannot send their shared-memory policy: every such job failed before)."""
+    need("joblib")
+    sweep = tmp_path / "sweep"
+    result = run_cli(
+        "-m",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+        "algo=ppo",
+        "algo.num_workers=2",
+        "algo.envs_per_worker=2",
+        "algo.frames_per_batch=64",
+        "algo.compile=false",
+        "total_frames=128",
+        "eval.episodes=1",
+        "env=pendulum",
+        "logger=csv",
+        "dist=beta,gaussian",
+        f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    runs = _runs(sweep)
+    assert len(runs) == 2
+    for run in runs.values():
+        assert not (run / "FAILED").exists(), (run / "FAILED").read_text()[-2000:]
+        assert "train/frames" in (run / "metrics.csv").read_text()
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local", "ray"])
 def test_a_failing_job_does_not_stop_a_parallel_sweep(tmp_path, launcher):
     """seed=-1 fails validation in its own process; the other job still runs and the failure's

@@ -4,6 +4,7 @@ the graceful stop on SIGINT/SIGTERM."""
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 import signal
 import sys
@@ -362,10 +363,25 @@ def make_collector(
     # synchronous collector's workers are idle while the learner updates. TorchRL 0.15 warns
     # unless this is said explicitly (its default becomes a private copy per worker in 0.16).
     sync = SharedMemWeightSyncScheme(atomic=False)
+    _standard_start_method()
     with _signals_blocked():  # the workers start with SIGINT/SIGTERM blocked, then ignore them
         return MultiSyncCollector(
             factories, policy, cat_results="stack", weight_sync_schemes={"policy": sync}, **common
         )
+
+
+def _standard_start_method() -> None:
+    """TorchRL's collectors start their workers with the process's global start method when one
+    is set. A job of ``hydra/launcher=joblib`` runs in a loky worker, whose global method is
+    loky's: its pickler cannot send the policy's shared-memory tensors ("A non-serializable
+    object was passed to the collector workers"). There, spawn is set (TorchRL's own default)."""
+    if multiprocessing.get_start_method(allow_none=True) not in (
+        None,
+        "spawn",
+        "fork",
+        "forkserver",
+    ):
+        multiprocessing.set_start_method("spawn", force=True)
 
 
 def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:
