@@ -177,6 +177,41 @@ def test_a_signal_where_python_ignores_exceptions_still_stops_start_up_in_one_li
     assert done.stderr == "beta-rl: stopped by SIGTERM before training began\n"
 
 
+def test_a_signal_during_torchs_import_waits_for_it_then_stops_in_one_line():
+    """Ctrl-C while torch's import runs (where a raising handler can abort the process from a
+    C++ callback): the signal waits until torch's modules are all loaded, then stops start-up
+    with the one line and exit code 130."""
+    code = (
+        "import sys, types\n"
+        "import beta_rl, beta_rl.cli as cli\n"
+        "def main():\n"
+        "    print('importing', flush=True)\n"
+        "    try:\n"
+        "        import torch\n"
+        "    except KeyboardInterrupt:\n"
+        "        print(all(m in sys.modules for m in ('torch.nn', 'torch.functional')), flush=True)\n"
+        "        raise\n"
+        "app = types.ModuleType('beta_rl.app')\n"
+        "app.main = main\n"
+        "sys.modules['beta_rl.app'] = beta_rl.app = app\n"
+        "cli.main()\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout.readline() == "importing\n"
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGINT, err[-3000:]
+    assert out == "True\n"
+    assert err == "beta-rl: stopped by SIGINT before training began\n"
+
+
 def test_threads_auto_is_the_jobs_share_of_the_cores(monkeypatch):
     monkeypatch.setenv("SLURM_CPUS_PER_TASK", "8")  # the cores this job may use
     monkeypatch.setattr(os, "getloadavg", lambda: (0.2, 0.0, 0.0))  # a quiet machine
