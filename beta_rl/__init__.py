@@ -12,11 +12,12 @@ with gymnasium, and the ``${loguniform:...}`` resolver with OmegaConf, when thos
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import ModuleType
 from typing import Any
 
@@ -60,20 +61,23 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'beta_rl' has no attribute {name!r}")
 
 
-class _PostImportHooks:
-    """Calls ``callback(module)`` right after a module's code has run, the first time it is
-    imported: a meta path finder (``importlib.abc.MetaPathFinder``'s protocol; that module
-    itself is not imported, it costs more than the rest of start-up here) that locates the module as the others would and wraps its loader's
-    ``exec_module`` (the loader itself, and so the module's ``__spec__`` and resources, stay the
-    standard ones). A spec looked up but never loaded (``importlib.util.find_spec``) leaves the
-    hook in place."""
+class _ImportHooks:
+    """Runs the module's code, the first time it is imported, inside ``around()`` contexts and
+    calls ``callback(module)`` right after it: a meta path finder (``importlib.abc.MetaPathFinder``'s
+    protocol; that module itself is not imported, it costs more than the rest of start-up here)
+    that locates the module as the others would and wraps its loader's ``exec_module`` (the
+    loader itself, and so the module's ``__spec__`` and resources, stay the standard ones). A
+    spec looked up but never loaded (``importlib.util.find_spec``) leaves the hooks in place."""
 
     def __init__(self) -> None:
         self.hooks: dict[str, list[Callable[[ModuleType], None]]] = {}
+        self.around: dict[str, list[Callable[[], contextlib.AbstractContextManager]]] = {}
         self._finding: set[str] = set()
 
     def find_spec(self, fullname: str, path=None, target=None):
-        if fullname not in self.hooks or fullname in self._finding:
+        if fullname not in self.hooks and fullname not in self.around:
+            return None
+        if fullname in self._finding:
             return None
         self._finding.add(fullname)
         try:
@@ -85,17 +89,25 @@ class _PostImportHooks:
             return spec
         exec_module = loader.exec_module
 
-        def exec_then_hooks(module: ModuleType) -> None:
-            exec_module(module)
+        def exec_with_hooks(module: ModuleType) -> None:
             vars(loader).pop("exec_module", None)  # the loader's own again
+            with contextlib.ExitStack() as stack:
+                for around in self.around.pop(fullname, []):
+                    stack.enter_context(around())
+                exec_module(module)
             for callback in self.hooks.pop(fullname, []):
                 callback(module)
 
-        loader.exec_module = exec_then_hooks
+        loader.exec_module = exec_with_hooks
         return spec
 
 
-_HOOKS = _PostImportHooks()
+_HOOKS = _ImportHooks()
+
+
+def _install_hooks() -> None:
+    if _HOOKS not in sys.meta_path:
+        sys.meta_path.insert(0, _HOOKS)
 
 
 def when_imported(name: str, callback: Callable[[ModuleType], None]) -> None:
@@ -105,8 +117,15 @@ def when_imported(name: str, callback: Callable[[ModuleType], None]) -> None:
         callback(module)
         return
     _HOOKS.hooks.setdefault(name, []).append(callback)
-    if _HOOKS not in sys.meta_path:
-        sys.meta_path.insert(0, _HOOKS)
+    _install_hooks()
+
+
+def while_importing(name: str, around: Callable[[], contextlib.AbstractContextManager]) -> None:
+    """Run module ``name``'s code inside the context ``around()`` the first time it is imported;
+    nothing if it already is."""
+    if name not in sys.modules:
+        _HOOKS.around.setdefault(name, []).append(around)
+        _install_hooks()
 
 
 def _register_offroad(gym: ModuleType) -> None:
@@ -123,20 +142,15 @@ def _register_offroad(gym: ModuleType) -> None:
 when_imported("gymnasium", _register_offroad)
 
 
-class _GlfwLibrary:
-    """Names glfw's own bundled library in ``PYGLFW_LIBRARY`` when glfw is about to be imported
-    (a user's own value, or ``MUJOCO_GL=glfw``, wins). MuJoCo and gymnasium's MuJoCo envs import
-    glfw even when rendering through EGL, and glfw, to pick a library, starts ``python -c`` once
-    per candidate to read its version: a Python start-up for every process that imports it (the
+@contextlib.contextmanager
+def _glfw_library() -> Iterator[None]:
+    """Name glfw's own bundled library in ``PYGLFW_LIBRARY`` while glfw is imported (a user's
+    own value, or ``MUJOCO_GL=glfw``, wins). MuJoCo and gymnasium's MuJoCo envs import glfw
+    even when rendering through EGL, and glfw, to pick a library, starts ``python -c`` once per
+    candidate to read its version: a Python start-up for every process that imports it (the
     learner, each collector worker), and a child that a Ctrl-C during start-up interrupts with
     a traceback. Set only if that library loads; the variable reaches the workers too."""
-
-    def find_spec(self, fullname: str, path=None, target=None) -> None:
-        if fullname != "glfw":
-            return None
-        sys.meta_path.remove(self)
-        if os.environ.get("MUJOCO_GL", "").lower() == "glfw" or os.environ.get("PYGLFW_LIBRARY"):
-            return None
+    if os.environ.get("MUJOCO_GL", "").lower() != "glfw" and not os.environ.get("PYGLFW_LIBRARY"):
         import ctypes
 
         for entry in sys.path:
@@ -148,11 +162,10 @@ class _GlfwLibrary:
                     continue
                 os.environ["PYGLFW_LIBRARY"] = library
                 break
-        return None
+    yield
 
 
-if "glfw" not in sys.modules:
-    sys.meta_path.insert(0, _GlfwLibrary())
+while_importing("glfw", _glfw_library)
 
 
 def _loguniform(low: float, high: float, seed: int) -> float:

@@ -26,13 +26,15 @@ that a signal at any moment of start-up is one line rather than a traceback.
 
 from __future__ import annotations
 
-import importlib.util
+import contextlib
 import os
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 
-from beta_rl.errors import Interrupted  # the standard library only (beta_rl/__init__.py)
+from beta_rl import while_importing  # the standard library only (beta_rl/__init__.py)
+from beta_rl.errors import Interrupted
 
 __all__ = ["main"]
 
@@ -61,33 +63,17 @@ def _raised_again(hook):  # noqa: ANN001, ANN202 (sys.unraisablehook's type is p
     return handle
 
 
-class _TorchImportBlocksSignals:
-    """A meta-path finder that runs torch's own import (about 1.4 s of start-up) with the stop
-    signals blocked in this thread: a handler that raises there sometimes runs inside a C++
-    callback of torch's initialization, which cannot pass the exception on, and the process
-    aborts (SIGABRT, no line). A signal sent meanwhile stays pending and is raised as soon as
-    the import has run."""
-
-    def find_spec(self, fullname: str, path=None, target=None):  # noqa: ANN001, ANN201
-        if fullname != "torch":
-            return None
-        sys.meta_path.remove(self)
-        spec = importlib.util.find_spec(fullname)  # as the other finders see it
-        loader = getattr(spec, "loader", None)
-        if loader is None or not hasattr(loader, "exec_module"):
-            return spec
-        exec_module = loader.exec_module
-
-        def exec_blocked(module) -> None:  # noqa: ANN001
-            vars(loader).pop("exec_module", None)  # the loader's own again
-            before = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-            try:
-                exec_module(module)
-            finally:
-                signal.pthread_sigmask(signal.SIG_SETMASK, before)
-
-        loader.exec_module = exec_blocked
-        return spec
+@contextlib.contextmanager
+def _stop_signals_blocked() -> Iterator[None]:
+    """SIGINT and SIGTERM blocked in this thread, for torch's own import (about 1.4 s of
+    start-up): a handler that raises there sometimes runs inside a C++ callback of torch's
+    initialization, which cannot pass the exception on, and the process aborts (SIGABRT, no
+    line). A signal sent meanwhile stays pending and is raised as soon as the import has run."""
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
 
 
 def main() -> None:
@@ -96,8 +82,7 @@ def main() -> None:
     previous = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
     hook = sys.unraisablehook
     sys.unraisablehook = _raised_again(hook)
-    if "torch" not in sys.modules:
-        sys.meta_path.insert(0, _TorchImportBlocksSignals())
+    while_importing("torch", _stop_signals_blocked)
     try:
         from beta_rl import app
 
