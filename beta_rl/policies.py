@@ -520,7 +520,9 @@ class SamplingPolicy(TensorDictModuleBase):
             raise ValueError("SamplingPolicy: an actor of make_actor's layout is needed")
         net, dist = nets[0], dists[0]
         self.actor = actor
-        object.__setattr__(self, "_network", net.module)  # inside actor: not a second submodule
+        #: The actor's network (observations to the parameters' tensors); held inside ``actor``,
+        #: not registered a second time.
+        object.__setattr__(self, "network", net.module)
         self.in_keys = list(net.in_keys)
         self._param_keys = list(net.out_keys)
         self._arguments = [
@@ -533,14 +535,20 @@ class SamplingPolicy(TensorDictModuleBase):
         self._log_prob_key = dist.log_prob_key
         self.out_keys = [*self._param_keys, self._action_key, self._log_prob_key]
 
+    def distribution(self, outputs) -> torch.distributions.Distribution:  # noqa: ANN001
+        """The actor's distribution for :attr:`network`'s ``outputs`` (a tensor or a tuple, in
+        the order of the parameter keys)."""
+        out = outputs if isinstance(outputs, tuple) else (outputs,)
+        return self._dist_class(
+            **{name: out[i] for name, i in self._arguments}, **self._dist_kwargs
+        )
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if (interaction_type() or InteractionType.RANDOM) is not InteractionType.RANDOM:
             return self.actor(tensordict)
-        out = self._network(*(tensordict.get(key) for key in self.in_keys))
+        out = self.network(*(tensordict.get(key) for key in self.in_keys))
         out = out if isinstance(out, tuple) else (out,)
-        dist = self._dist_class(
-            **{name: out[i] for name, i in self._arguments}, **self._dist_kwargs
-        )
+        dist = self.distribution(out)
         joint = "rsample_and_log_prob" if dist.has_rsample else "sample_and_log_prob"
         if callable(getattr(type(dist), joint, None)):
             action, log_prob = getattr(dist, joint)(torch.Size(()))

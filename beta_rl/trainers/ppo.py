@@ -41,7 +41,6 @@ from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule, TensorDictSequential
 from torch import nn
 from torch.func import functional_call, grad
 from torchrl._utils import _standardize
@@ -52,6 +51,7 @@ from torchrl.objectives.value import GAE
 from beta_rl import checks
 from beta_rl.arguments import ALGORITHMS
 from beta_rl.distributions import policy_entropy, policy_kl
+from beta_rl.policies import SamplingPolicy
 from beta_rl.trainers.loop import Algorithm, Metrics, own_args
 
 __all__ = ["PPO", "MinibatchStep", "explained_variance"]
@@ -116,31 +116,19 @@ class MinibatchStep:
     def __init__(self, loss: ClipPPOLoss, *, max_grad_norm: float, compile: bool) -> None:
         self.loss = loss
         self.max_grad_norm = float(max_grad_norm)
-        actor, critic = loss.actor_network, loss.critic_network
-        dists = [m for m in actor.modules() if isinstance(m, ProbabilisticTensorDictModule)]
-        stats = [
-            m
-            for m in actor.modules()
-            if isinstance(m, TensorDictModule)
-            and not isinstance(m, (ProbabilisticTensorDictModule, TensorDictSequential))
-        ]
+        critic = loss.critic_network
+        try:
+            self.sampler = SamplingPolicy(loss.actor_network)  # its network and distribution
+        except ValueError:
+            self.sampler = None
         if (
-            len(dists) != 1
-            or len(stats) != 1
-            or not set(dists[0].in_keys) <= set(stats[0].out_keys)
-            or list(critic.in_keys) != list(stats[0].in_keys)
+            self.sampler is None
+            or list(critic.in_keys) != self.sampler.in_keys
             or list(critic.out_keys) != [loss.tensor_keys.value]
         ):
             raise ValueError("PPO: an actor or critic layout MinibatchStep does not know")
-        dist, stat = dists[0], stats[0]
-        self.obs_keys = list(stat.in_keys)
-        self.policy, self.value = stat.module, critic.module
-        out = list(stat.out_keys)
-        self._dist_args = [
-            (name, out.index(key)) for name, key in zip(dist.dist_keys, dist.in_keys, strict=True)
-        ]
-        self._dist_class = dist.distribution_class
-        self._dist_kwargs = dict(dist.distribution_kwargs or {})
+        self.obs_keys = self.sampler.in_keys
+        self.policy, self.value = self.sampler.network, critic.module
         self.networks = _Networks(self)
         # The trained tensors in the loss's order (the optimizer's, as checkpoints hold its
         # state), each with its name in `networks` for functional_call.
@@ -174,10 +162,7 @@ class MinibatchStep:
 
     def dist(self, obs: Sequence[torch.Tensor]) -> torch.distributions.Distribution:
         """π_θ(·|s) for the observations ``obs`` (one tensor per ``obs_keys`` entry)."""
-        out = self.policy(*obs)
-        out = out if isinstance(out, tuple) else (out,)
-        kwargs = {name: out[i] for name, i in self._dist_args}
-        return self._dist_class(**kwargs, **self._dist_kwargs)
+        return self.sampler.distribution(self.policy(*obs))
 
     def losses(
         self,
