@@ -362,10 +362,11 @@ def test_the_committed_tables_are_what_their_curves_give(name, panel, versus):
         assert block in (results / f"{name}.md").read_text()
 
 
-def test_trpo_rows_carry_tianshous_reference(tmp_path, capsys):
+def test_trpo_rows_carry_tianshous_published_figure(tmp_path, capsys):
     sweep = _sweep(tmp_path, seeds=3, envs=("humanoid",), algo="trpo")
     out = _table(capsys, sweep)
-    assert "Tianshou TRPO 1M" in out and "| 810 ± 126 |" in out
+    assert "Tianshou 1M" in out and "| 810.1 ± 126.1 |" in out
+    assert "CleanRL" not in out  # no published TRPO figure of CleanRL's
     assert "| 287.9 |" in out  # fig4_2_trpo's threshold for Humanoid
 
 
@@ -514,3 +515,37 @@ def test_a_run_is_finished_by_its_summary_or_an_older_runs_learning_curve(tmp_pa
     (runs[1] / "learning_curve.png").write_bytes(b"")  # a run older than the summary
     assert [r.dist for r in runs_of(load_table(sweep))] == ["gaussian"]
     assert f"skipping unfinished run {runs[0]}" in capsys.readouterr().err
+
+
+def test_behaviour_gives_each_runs_final_length_velocity_and_distance(tmp_path, capsys):
+    """Per run the mean of its last 3 evaluations of each behaviour metric; the CSV it writes
+    gives the same table; a run without the velocity (a task with none) shows a dash."""
+    from beta_rl.report import behaviour_table
+
+    sweep = tmp_path / "sweep"
+    for job, (dist, seed, speed) in enumerate([("beta", 0, 0.1), ("beta", 1, 0.3),
+                                                ("gaussian", 0, 2.0)]):  # fmt: skip
+        run = _job(sweep, job, np.linspace(0, 5000, FRAMES.size), seed=seed, dist=dist,
+                   env="humanoid")  # fmt: skip
+        extra = [f"{f},eval/episode_length,{1000 if i > 5 else 100},0.0"
+                 for i, f in enumerate(FRAMES)]  # fmt: skip
+        extra += [f"{f},eval/x_velocity,{speed * i / 10:.6g},0.0" for i, f in enumerate(FRAMES)]
+        extra += [f"{f},eval/distance,{speed * i * 1.5:.6g},0.0" for i, f in enumerate(FRAMES)]
+        with open(run / "metrics.csv", "a") as f:
+            f.write("\n".join(extra) + "\n")
+    _job(sweep, 3, np.full(FRAMES.size, 9000.0), seed=0, env="inverted_double_pendulum")
+    table = behaviour_table(sweep)
+    seed1 = table[(table.env == "humanoid") & (table.dist == "beta") & (table.seed == 1)].iloc[0]
+    assert seed1["eval/return"] == pytest.approx(np.mean(np.linspace(0, 5000, 11)[-3:]))
+    assert seed1["eval/episode_length"] == 1000
+    assert seed1["eval/x_velocity"] == pytest.approx(0.3 * 0.9)  # i = 8, 9, 10
+    assert seed1["eval/distance"] == pytest.approx(0.3 * 9 * 1.5)
+    assert np.isnan(table[table.env == "inverted_double_pendulum"].iloc[0]["eval/x_velocity"])
+    out = tmp_path / "behaviour.csv"
+    main(["behaviour", str(sweep), "--csv", str(out), "--out", str(tmp_path / "b.md")])
+    text = capsys.readouterr().out
+    assert "| gaussian[clip=env] | 1 | 4500.0 | 1000 | 1.80 | 27.0 |" in text
+    assert "| beta | 2 | 4500.0 | 1000 | 0.18 (0.09 to 0.27) | 2.7 (1.3 to 4.0) |" in text
+    assert "| beta, seed 0 | 9000.0 | — | — | — |" in text  # inverted_double_pendulum
+    pd.testing.assert_frame_equal(behaviour_table(out), table, check_exact=False, rtol=1e-5)
+    assert (tmp_path / "b.md").read_text() == text

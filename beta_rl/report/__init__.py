@@ -20,6 +20,7 @@ from beta_rl.report.cli import main
 
 if TYPE_CHECKING:  # what type checkers and the API docs (static analysis) see
     from beta_rl.loggers import write_summary
+    from beta_rl.report.behaviour import behaviour_report, behaviour_table
     from beta_rl.report.figures import plot_learning_curve
     from beta_rl.report.runs import (
         COLUMNS,
@@ -61,6 +62,8 @@ _LAZY = {
          "probability_of_improvement", "summarize"],
         "beta_rl.report.stats",
     ),
+    "behaviour_report": "beta_rl.report.behaviour",
+    "behaviour_table": "beta_rl.report.behaviour",
     "report": "beta_rl.report.sweep",
     "TIANSHOU_TRPO_1M": "beta_rl.report.tables",
     "report_table": "beta_rl.report.tables",
@@ -72,6 +75,8 @@ __all__ = [
     "TIANSHOU_TRPO_1M",
     "Group",
     "aggregate_over_tasks",
+    "behaviour_report",
+    "behaviour_table",
     "bootstrap_ci",
     "compare",
     "csv_table",

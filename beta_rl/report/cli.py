@@ -19,6 +19,10 @@ README.md``: its copy in the README too).
 sweep (``+experiment=fig4_1_tune``) and writes each winner's settings as the per-(algo, env,
 dist) defaults of the ``tuned`` config group.
 
+``beta-rl-report behaviour SOURCE... [--csv OUT.csv] [--out FILE.md]`` gives what each run's
+final evaluations did beside their return (episode length, forward velocity, distance;
+:mod:`beta_rl.report.behaviour`).
+
 ``beta-rl-report rollouts OUT.png RUN_DIR...`` draws deterministic episodes of each off-road
 run's last checkpoint on the same procedural maps (one row per run).
 
@@ -36,7 +40,7 @@ from pathlib import Path
 
 from beta_rl.errors import ConfigError
 
-COMMANDS = ("table", "claims", "tuning", "rollouts")
+COMMANDS = ("table", "claims", "tuning", "behaviour", "rollouts")
 #: The packages of the ``report`` extra (pyproject.toml): the command does not run without them.
 EXTRA = ("pandas", "matplotlib", "rliable", "scipy")
 
@@ -111,6 +115,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     tuning.add_argument("--metric", default="eval/return", help="the metric --curves writes")
     tuning.add_argument("--curves", **curves)
+    behaviour = sub.add_parser("behaviour", help="episode length, velocity, distance per run")
+    behaviour.add_argument("sources", type=Path, nargs="+", help="sweeps or behaviour CSVs")
+    behaviour.add_argument("--csv", type=Path, metavar="OUT.csv", help="write the per-run rows")
+    behaviour.add_argument("--out", type=Path, metavar="FILE.md", help="write the markdown")
     rollouts = sub.add_parser("rollouts", help="draw deterministic off-road episodes")
     rollouts.add_argument("out", type=Path, metavar="OUT.png")
     rollouts.add_argument("runs", type=Path, nargs="+", metavar="RUN_DIR")
@@ -152,6 +160,10 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         print(run(lambda: tuning(args.sources, args.write_tuned)), end="")
         curves()
+    elif args.command == "behaviour":
+        from beta_rl.report.behaviour import behaviour_report
+
+        print(run(lambda: behaviour_report(args.sources, args.out, args.csv)), end="")
     elif args.command == "rollouts":
         from beta_rl.envs.offroad_rollouts import atv_rollouts
 

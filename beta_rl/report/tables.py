@@ -10,16 +10,59 @@ import numpy as np
 from beta_rl.report.runs import LAST
 from beta_rl.report.stats import MIN_RUNS_IQM, REPS, Group, aggregate_over_tasks, compare
 
-#: Tianshou's TRPO benchmark on the same three tasks (MuJoCo v4, 1M environment steps, 10 seeds):
+#: Tianshou's TRPO benchmark on the same three tasks (1M environment steps, 10 seeds):
 #: the max over evaluations of the mean curve within the budget, ± 1 std over seeds. Source: the
 #: TRPO table of Tianshou's MuJoCo benchmark, examples/mujoco/README.md of
 #: https://github.com/thu-ml/tianshou ("TRPO": Humanoid 810.1 ± 126.1, InvertedDoublePendulum
 #: 8435.2 ± 1073.3, InvertedPendulum 1000.0 ± 0.0).
 TIANSHOU_TRPO_1M: dict[str, tuple[float, float]] = {
-    "humanoid": (810.0, 126.0),
-    "inverted_double_pendulum": (8435.0, 1073.0),
+    "humanoid": (810.1, 126.1),
+    "inverted_double_pendulum": (8435.2, 1073.3),
     "inverted_pendulum": (1000.0, 0.0),
 }
+#: Tianshou's PPO benchmark, the same README's PPO table, "Tianshou (1M)" column (code at commit
+#: 6426a39; gym 0.17.3, mujoco 2.0.2.13; the -v3 locomotion tasks, Reacher, InvertedPendulum and
+#: InvertedDoublePendulum -v2): "the max average return over 10 trails (different seeds) ± a
+#: single standard deviation over trails. Each trial is averaged on another 10 test seeds. Only
+#: the first 1M steps data will be considered."
+TIANSHOU_PPO_1M: dict[str, tuple[float, float]] = {
+    "hopper": (2609.3, 700.8),
+    "walker2d": (3588.5, 756.6),
+    "halfcheetah": (5783.9, 1244.0),
+    "ant": (3258.4, 1079.3),
+    "humanoid": (787.1, 193.5),
+    "inverted_double_pendulum": (9231.3, 270.4),
+    "inverted_pendulum": (1000.0, 0.0),
+    "swimmer": (66.7, 99.1),
+    "reacher": (-4.1, 0.3),
+}
+#: CleanRL's ppo_continuous_action.py (docs/rl-algorithms/ppo.md, "MuJoCo v4", the runs tagged
+#: pr-424; gymnasium -v4 tasks, 3 seeds, 1M steps, the script's default): the Open RL
+#: Benchmark's table, each seed's mean return of its last 100 *training* episodes (the
+#: stochastic policy), mean ± std over seeds. Ant, InvertedDoublePendulum, Swimmer and Reacher
+#: have no 1M figure there.
+CLEANRL_PPO_1M: dict[str, tuple[float, float]] = {
+    "hopper": (2382.86, 271.74),
+    "walker2d": (2287.95, 571.78),
+    "halfcheetah": (1442.64, 46.03),
+    "humanoid": (716.11, 49.08),
+    "inverted_pendulum": (963.09, 22.20),
+}
+#: The peers' columns: (head, {algo: {env: (mean, std)}}).
+PUBLISHED = (
+    ("Tianshou 1M (max of mean curve ± std, 10 seeds)",
+     {"trpo": TIANSHOU_TRPO_1M, "ppo": TIANSHOU_PPO_1M}),
+    ("CleanRL 1M (last 100 training episodes ± std, 3 seeds)", {"ppo": CLEANRL_PPO_1M}),
+)  # fmt: skip
+
+
+def _published(groups: Sequence) -> list[int]:
+    """The indices of :data:`PUBLISHED`'s columns that hold a figure for one of the groups."""
+    return [
+        i
+        for i, (_, refs) in enumerate(PUBLISHED)
+        if any(g.env in refs.get(g.algo, {}) for g in groups)
+    ]
 
 
 def markdown(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
@@ -82,7 +125,7 @@ def pairs(groups: Sequence, versus: str = "dist") -> list[tuple]:
     return out
 
 
-def _group_row(g: Group, any_iqm: bool, any_threshold: bool, tianshou: bool) -> list[str]:
+def _group_row(g: Group, any_iqm: bool, any_threshold: bool, published: list[int]) -> list[str]:
     row = [g.panel, g.label, str(g.n), f"{g.budget:,.0f}"]
     if g.stats is not None:
         row += [ci(g.stats["iqm"])] * any_iqm + [ci(g.stats["mean"])]
@@ -109,9 +152,9 @@ def _group_row(g: Group, any_iqm: bool, any_threshold: bool, tianshou: bool) -> 
             if len(shares)
             else "— (none reach it)"
         )
-    if tianshou:
-        ref = TIANSHOU_TRPO_1M.get(g.env) if g.algo == "trpo" else None
-        row.append(f"{ref[0]:,.0f} ± {ref[1]:,.0f}" if ref else "—")
+    for i in published:
+        ref = PUBLISHED[i][1].get(g.algo, {}).get(g.env)
+        row.append(f"{ref[0]:,.1f} ± {ref[1]:,.1f}" if ref else "—")
     return row
 
 
@@ -162,7 +205,7 @@ def report_table(
     Gaussian by default), and the caption."""
     any_iqm = any(g.n >= MIN_RUNS_IQM for g in groups)
     any_threshold = any(g.threshold is not None for g in groups)
-    tianshou = any(g.algo == "trpo" and g.env in TIANSHOU_TRPO_1M for g in groups)
+    published = _published(groups)
     head = [panel, "group", "runs", "budget (frames)"]
     head += ["final return: IQM [95% CI]"] * any_iqm
     head += ["final return: mean [95% CI]", "max of mean curve ± std (at frames)"]
@@ -170,8 +213,8 @@ def report_table(
         head += ["threshold", "frames to it, per run"]
         head.append("frames to it: IQM [95% CI]" if any_iqm else "frames to it: mean")
         head.append("fall-back share: mean (runs that fall back / reach it)")
-    head += ["Tianshou TRPO 1M (max of mean curve ± std, 10 seeds)"] * tianshou
-    lines = markdown(head, [_group_row(g, any_iqm, any_threshold, tianshou) for g in groups])
+    head += [PUBLISHED[i][0] for i in published]
+    lines = markdown(head, [_group_row(g, any_iqm, any_threshold, published) for g in groups])
     all_pairs = pairs(groups, versus)
     a_name, b_name = ("Beta", "Gaussian") if versus == "dist" else ("A", "B")
     if all_pairs:
@@ -186,10 +229,10 @@ def report_table(
         cols += [f"P({a_name} falls back less) [95% CI]"] * any_threshold
         lines += ["", *markdown(cols, _pair_rows(all_pairs, versus, reps, any_threshold))]
     return "\n".join(lines + _caption(reps, panel, versus, a_name, bool(all_pairs), any_iqm,
-                                      any_threshold, tianshou, budget_given)) + "\n"  # fmt: skip
+                                      any_threshold, published, budget_given)) + "\n"  # fmt: skip
 
 
-def _caption(reps, panel, versus, a_name, any_pairs, any_iqm, any_threshold, tianshou,
+def _caption(reps, panel, versus, a_name, any_pairs, any_iqm, any_threshold, published,
              budget_given) -> list[str]:  # fmt: skip
     budget = "--budget" if budget_given else "the last evaluation all runs of the group have"
     caption = [
@@ -237,9 +280,17 @@ def _caption(reps, panel, versus, a_name, any_pairs, any_iqm, any_threshold, tia
             f"{versus}. P(A > B): rliable's probability of improvement of the final returns (the "
             "chance that a random run of A ends above a random run of B; 0.5: no difference)."
         )
-    if tianshou:
+    if 0 in published:
         caption.append(
-            "Tianshou TRPO 1M: Tianshou's MuJoCo benchmark (v4 tasks, 10 seeds), the max of the "
-            "mean curve within 1M steps ± 1 std: compare it with the max-of-mean-curve column."
+            "Tianshou 1M: Tianshou's MuJoCo benchmark (examples/mujoco/README.md, 10 seeds, gym "
+            "0.17.3's -v3/-v2 tasks; PPO's code at commit 6426a39), the max of the mean curve "
+            "within 1M steps ± 1 std: compare it with the max-of-mean-curve column."
+        )
+    if 1 in published:
+        caption.append(
+            "CleanRL 1M: ppo_continuous_action.py's published table (docs/rl-algorithms/ppo.md, "
+            "runs tagged pr-424, gymnasium -v4 tasks, 3 seeds), each seed's mean return over its "
+            "last 100 training episodes of the stochastic policy, ± the std over seeds: closest to"
+            " the final-return column, though this project evaluates the deterministic policy."
         )
     return caption
