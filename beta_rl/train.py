@@ -14,10 +14,10 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from beta_rl import build, runlock
+from beta_rl import build, runlock, workers
 from beta_rl.errors import ConfigError
 from beta_rl.loggers import CSV_NAME, write_summary
-from beta_rl.threads import intra_op_threads, job_threads
+from beta_rl.threads import available_cores, intra_op_threads, job_threads
 
 # Nothing above imports torch: a bad value is one line before it is (preflight's validate).
 __all__ = ["preflight", "train", "validate"]
@@ -63,6 +63,8 @@ def preflight(cfg: DictConfig, run_dir: str | Path | None = None) -> dict[str, A
     """
     validate(cfg)
     build.check_logger_settings(cfg)
+    if _collector_workers(cfg) > 1:  # its imports overlap the rest of the start (beta_rl.workers)
+        workers.start_server()
     created = runlock.acquire(run_dir) if run_dir is not None else False
     try:
         state = _checkpoint_to_resume(cfg, run_dir)
@@ -81,6 +83,15 @@ def preflight(cfg: DictConfig, run_dir: str | Path | None = None) -> dict[str, A
     if run_dir is not None:
         runlock.announce(run_dir)
     return state
+
+
+def _collector_workers(cfg: DictConfig) -> int:
+    """The collector worker processes the run will start (``algo.num_workers``; none for ACER's
+    Hogwild learners, which fork themselves)."""
+    algo = cfg.algo
+    if "num_workers" not in algo or int(algo.get("learners", 1)) > 1:
+        return 0
+    return available_cores() if algo.num_workers == "auto" else int(algo.num_workers)
 
 
 def _checkpoint_to_resume(cfg: DictConfig, run_dir: str | Path | None) -> dict[str, Any] | None:

@@ -86,6 +86,23 @@ def descendants(pid: int) -> set[int]:
     return found
 
 
+def collector_workers(below: set[int]) -> tuple[list[int], list[int]]:
+    """The worker servers and the collector workers among ``below``: the workers are forks of
+    the server (beta_rl.workers), which the run started (or spawned interpreters)."""
+
+    def parent(pid: int) -> int:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+    def command(pid: int) -> bytes:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+
+    servers = {p for p in below if b"forkserver import main" in command(p)
+               and b"forkserver import main" not in command(parent(p))}  # fmt: skip
+    return sorted(servers), [
+        p for p in below if parent(p) in servers or b"spawn_main" in command(p)
+    ]
+
+
 def alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -126,9 +143,9 @@ def stop_run(algo: str, signum: int, tmp_path: Path, logger: str = "csv") -> tup
     wait_for_first_iteration(proc, run_dir)
     below = descendants(proc.pid)
     if algo.startswith(("trpo", "acer")):
-        workers = [p for p in below if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        servers, workers = collector_workers(below)
         assert len(workers) == 2, below
-        for pid in workers:  # they ignore SIGINT, SIGTERM and SLURM's --signal (SIGUSR2)
+        for pid in servers + workers:  # they ignore SIGINT, SIGTERM and SLURM's --signal (SIGUSR2)
             status = Path(f"/proc/{pid}/status").read_text()
             ignored = int(status.split("SigIgn:")[1].split()[0], 16)
             for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2):

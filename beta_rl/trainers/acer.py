@@ -48,6 +48,7 @@ from beta_rl.trainers import common
 from beta_rl.trainers.common import mlp_actor_critic, task_specs
 from beta_rl.trainers.common import num_workers as num_workers_of
 from beta_rl.trainers.loop import Algorithm, Metrics, own_args
+from beta_rl.workers import worker_signals
 
 __all__ = [
     "ACER",
@@ -466,9 +467,9 @@ class ACER(Algorithm):
         episode and policy statistics and update metrics to the main process, and answers its
         ``state`` requests (replay, RNG, counters, as bytes) between batches; it ends on
         ``stop`` or when the main process is gone."""
-        for signum in common._worker_signals():  # the main process decides the stop
+        for signum in worker_signals():  # the main process decides the stop
             signal.signal(signum, signal.SIG_IGN)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, common._worker_signals())
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, worker_signals())
 
         def alive() -> bool:
             return os.getppid() == parent

@@ -4,8 +4,8 @@ the graceful stop on SIGINT/SIGTERM."""
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
+import random
 import signal
 import sys
 import threading
@@ -34,6 +34,7 @@ from beta_rl.errors import ConfigError, Stopped, TrainingDiverged
 from beta_rl.models import Networks
 from beta_rl.policies import SamplingPolicy, head_size, make_actor, policy_family
 from beta_rl.threads import available_cores
+from beta_rl.workers import STOP_SIGNALS, cluster_signal, start_server, worker_signals
 
 __all__ = [
     "GracefulStop",
@@ -53,22 +54,6 @@ __all__ = [
     "resolve_device",
     "task_specs",
 ]
-
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-def cluster_signal() -> signal.Signals | None:
-    """The signal submitit asks SLURM for before a job's time limit (``--signal``; SIGUSR2
-    unless ``SUBMITIT_PREEMPT_SIGNAL`` names another, as submitit reads it)."""
-    return getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"), None)
-
-
-def _worker_signals() -> tuple[int, ...]:
-    """What collector workers ignore: SIGINT, SIGTERM and SLURM's ``--signal``, which SLURM
-    sends to every process of the job step (its default action would end a worker)."""
-    usr = cluster_signal()
-    return STOP_SIGNALS if usr is None or usr in STOP_SIGNALS else (*STOP_SIGNALS, usr)
 
 
 class GracefulStop:
@@ -142,7 +127,7 @@ class GracefulStop:
 
 @contextmanager
 def _signals_blocked():
-    """Block the stop signals (:func:`_worker_signals`) in this thread while collector workers
+    """Block the stop signals (:func:`~beta_rl.workers.worker_signals`) in this thread while collector workers
     start, and ignore them for the moment each one is started (``Process.start``: the fork and
     exec). A process started so keeps the ignored signals through exec (a spawned one keeps no
     mask), so a Ctrl-C during its start-up (the interpreter, the imports, the env) does not kill
@@ -151,7 +136,7 @@ def _signals_blocked():
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    signals = _worker_signals()
+    signals = worker_signals()
     old = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
     start = BaseProcess.start
 
@@ -179,15 +164,21 @@ def _signals_blocked():
 
 def _worker_env(factory: EnvFactory, num_envs: int, seed: int, learner: int) -> EnvBase:
     """``num_envs`` copies of the task for a collector worker process, which ignores SIGINT,
-    SIGTERM and SLURM's ``--signal`` (:func:`_worker_signals`): Ctrl-C reaches the whole process
-    group and SLURM signals every process of the job step, but the learner decides the stop and
-    shuts the workers down (a worker that died first would take the learner down with it).
+    SIGTERM and SLURM's ``--signal`` (:func:`~beta_rl.workers.worker_signals`): Ctrl-C reaches
+    the whole process group and SLURM signals every process of the job step, but the learner
+    decides the stop and shuts the workers down (a worker that died first would take the learner
+    down with it). The worker's random generators (torch's, which draws the policy's actions,
+    numpy's and Python's) are seeded with its copies' ``seed``: the run's seed fixes its draws,
+    and two workers forked from one server (:mod:`beta_rl.workers`) do not share a stream.
     ``learner`` is the learner's pid: in that process nothing is changed."""
     if os.getpid() != learner:
-        ignored = _worker_signals()
+        ignored = worker_signals()
         for signum in ignored:
             signal.signal(signum, signal.SIG_IGN)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, ignored)  # ignored now, not pending
+        torch.manual_seed(seed)
+        np.random.seed(seed % 2**32)
+        random.seed(seed)
     return factory(num_envs, seed)
 
 
@@ -363,25 +354,11 @@ def make_collector(
     # synchronous collector's workers are idle while the learner updates. TorchRL 0.15 warns
     # unless this is said explicitly (its default becomes a private copy per worker in 0.16).
     sync = SharedMemWeightSyncScheme(atomic=False)
-    _standard_start_method()
+    start_server()  # workers are forks of it (beta_rl.workers); already running in a CLI run
     with _signals_blocked():  # the workers start with SIGINT/SIGTERM blocked, then ignore them
         return MultiSyncCollector(
             factories, policy, cat_results="stack", weight_sync_schemes={"policy": sync}, **common
         )
-
-
-def _standard_start_method() -> None:
-    """TorchRL's collectors start their workers with the process's global start method when one
-    is set. A job of ``hydra/launcher=joblib`` runs in a loky worker, whose global method is
-    loky's: its pickler cannot send the policy's shared-memory tensors ("A non-serializable
-    object was passed to the collector workers"). There, spawn is set (TorchRL's own default)."""
-    if multiprocessing.get_start_method(allow_none=True) not in (
-        None,
-        "spawn",
-        "fork",
-        "forkserver",
-    ):
-        multiprocessing.set_start_method("spawn", force=True)
 
 
 def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:
