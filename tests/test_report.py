@@ -549,3 +549,30 @@ def test_behaviour_gives_each_runs_final_length_velocity_and_distance(tmp_path, 
     assert "| beta, seed 0 | 9000.0 | — | — | — |" in text  # inverted_double_pendulum
     pd.testing.assert_frame_equal(behaviour_table(out), table, check_exact=False, rtol=1e-5)
     assert (tmp_path / "b.md").read_text() == text
+
+
+def test_spread_sets_each_rerun_beside_the_reference_seeds(tmp_path, capsys):
+    """A rerun inside the reference seeds' range at every evaluation, and one below it."""
+    ref = tmp_path / "ref"
+    for seed in range(3):
+        _job(ref, seed, np.linspace(0, 100 + 10 * seed, FRAMES.size), seed=seed)
+    rerun = tmp_path / "rerun"
+    _job(rerun, 0, np.linspace(0, 105, FRAMES.size), seed=0)
+    _job(rerun, 1, np.linspace(0, 50, FRAMES.size), seed=1)
+    main(["spread", str(ref), str(rerun)])
+    out = capsys.readouterr().out
+    top = np.linspace(0, 105, FRAMES.size)[-3:].mean()
+    assert f"| pendulum | beta | 0 | {top:.1f} | {np.linspace(0, 100, 11)[-3:].mean():.1f} |" in out
+    assert "| yes | 100% of 11 |" in out
+    assert "| **no** | 9% of 11 |" in out  # seed 1: only frame 0 (all curves start at 0)
+
+
+def test_the_readmes_acer_reruns_are_what_their_curves_give():
+    from beta_rl.report.spread import spread_markdown, spread_rows
+
+    results = Path(__file__).parents[1] / "docs" / "results"
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    for name, where in (("fig4_2_acer", None), ("fig4_3", "replay_ratio=4")):
+        rows = spread_rows(results / f"{name}_curves.csv", results / f"{name}_reruns_curves.csv",
+                           where)  # fmt: skip
+        assert spread_markdown(rows) in readme

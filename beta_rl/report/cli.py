@@ -23,6 +23,9 @@ dist) defaults of the ``tuned`` config group.
 final evaluations did beside their return (episode length, forward velocity, distance;
 :mod:`beta_rl.report.behaviour`).
 
+``beta-rl-report spread REFERENCE SOURCE... [--where KEY=VALUE]`` puts each rerun beside the
+spread of the committed seeds of its task and distribution (:mod:`beta_rl.report.spread`).
+
 ``beta-rl-report rollouts OUT.png RUN_DIR...`` draws deterministic episodes of each off-road
 run's last checkpoint on the same procedural maps (one row per run).
 
@@ -40,7 +43,7 @@ from pathlib import Path
 
 from beta_rl.errors import ConfigError
 
-COMMANDS = ("table", "claims", "tuning", "behaviour", "rollouts")
+COMMANDS = ("table", "claims", "tuning", "behaviour", "spread", "rollouts")
 #: The packages of the ``report`` extra (pyproject.toml): the command does not run without them.
 EXTRA = ("pandas", "matplotlib", "rliable", "scipy")
 
@@ -119,6 +122,10 @@ def _parser() -> argparse.ArgumentParser:
     behaviour.add_argument("sources", type=Path, nargs="+", help="sweeps or behaviour CSVs")
     behaviour.add_argument("--csv", type=Path, metavar="OUT.csv", help="write the per-run rows")
     behaviour.add_argument("--out", type=Path, metavar="FILE.md", help="write the markdown")
+    spread = sub.add_parser("spread", help="reruns against the committed seeds' spread")
+    spread.add_argument("reference", type=Path, help="the committed runs (a curves CSV)")
+    spread.add_argument("sources", type=Path, nargs="+", help="the reruns: sweeps or CSVs")
+    spread.add_argument("--where", metavar="KEY=VALUE", help="reference runs with this override")
     rollouts = sub.add_parser("rollouts", help="draw deterministic off-road episodes")
     rollouts.add_argument("out", type=Path, metavar="OUT.png")
     rollouts.add_argument("runs", type=Path, nargs="+", metavar="RUN_DIR")
@@ -164,6 +171,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         from beta_rl.report.behaviour import behaviour_report
 
         print(run(lambda: behaviour_report(args.sources, args.out, args.csv)), end="")
+    elif args.command == "spread":
+        from beta_rl.report.spread import spread_markdown, spread_rows
+
+        print(spread_markdown(run(lambda: spread_rows(args.reference, args.sources, args.where))),
+              end="")  # fmt: skip
     elif args.command == "rollouts":
         from beta_rl.envs.offroad_rollouts import atv_rollouts
 
