@@ -39,6 +39,7 @@ def test_a_seed_fixes_the_workers_draws_and_the_workers_draw_apart():
 
 
 def test_the_workers_are_forks_of_a_server_with_one_thread_and_the_stop_signals_ignored():
+    before = {s: signal.getsignal(s) for s in workers.worker_signals()}
     assert workers.start_server()
     assert multiprocessing.get_start_method() == "forkserver"
     pid = forkserver._forkserver._forkserver_pid
@@ -50,4 +51,4 @@ def test_the_workers_are_forks_of_a_server_with_one_thread_and_the_stop_signals_
     assert workers.start_server()  # idempotent: the same server
     assert forkserver._forkserver._forkserver_pid == pid
     # This process's own dispositions are back as they were.
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert {s: signal.getsignal(s) for s in workers.worker_signals()} == before
