@@ -17,10 +17,10 @@ from beta_rl.models import RBFFeatures
 from beta_rl.policies import (
     ALL_DISTS,
     DISTS,
-    SamplingPolicy,
     BetaHead,
     GaussianHead,
     PolicyFamily,
+    SamplingPolicy,
     head_size,
     make_actor,
     mean_of,
@@ -82,7 +82,7 @@ def test_the_collectors_sampling_policy_draws_what_the_actor_draws(dist):
         torch.manual_seed(seed)
         got = policy(td.clone())
         assert set(got.keys()) == set(want.keys())
-        for key in want.keys():
+        for key in want.keys():  # noqa: SIM118 (a TensorDict iterates over its rows)
             assert torch.equal(got[key], want[key]), key
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         torch.testing.assert_close(policy(td.clone())["action"], actor(td.clone())["action"])

@@ -576,3 +576,11 @@ def test_the_readmes_acer_reruns_are_what_their_curves_give():
         rows = spread_rows(results / f"{name}_curves.csv", results / f"{name}_reruns_curves.csv",
                            where)  # fmt: skip
         assert spread_markdown(rows) in readme
+
+
+def test_the_committed_behaviour_table_is_what_its_csv_gives():
+    from beta_rl.report.behaviour import behaviour_markdown, behaviour_table
+
+    results = Path(__file__).parents[1] / "docs" / "results"
+    table = behaviour_table(results / "mujoco_ppo_behaviour.csv")
+    assert behaviour_markdown(table) == (results / "mujoco_ppo_behaviour.md").read_text()
