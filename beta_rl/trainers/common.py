@@ -127,9 +127,10 @@ class GracefulStop:
 
 @contextmanager
 def _signals_blocked():
-    """Block the stop signals (:func:`~beta_rl.workers.worker_signals`) in this thread while collector workers
-    start, and ignore them for the moment each one is started (``Process.start``: the fork and
-    exec). A process started so keeps the ignored signals through exec (a spawned one keeps no
+    """Block the stop signals (:func:`~beta_rl.workers.worker_signals`) in this thread while
+    collector workers start, and ignore them for the moment each one is started
+    (``Process.start``: the fork and exec; a fork of the workers' server has them ignored from
+    the server). A process started so keeps the ignored signals through exec (a spawned one keeps no
     mask), so a Ctrl-C during its start-up (the interpreter, the imports, the env) does not kill
     it. In this process a signal sent meanwhile stays pending and reaches
     :class:`GracefulStop` once unblocked (one pending as a process starts is raised again)."""
