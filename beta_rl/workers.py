@@ -60,19 +60,23 @@ def worker_signals() -> tuple[int, ...]:
 def _as_a_worker_starts():
     """The environment and signal dispositions a process started meanwhile inherits: one
     OpenMP thread, the stop signals ignored (SIG_IGN survives exec; Python keeps an ignored
-    SIGINT at start-up). Restored afterwards; a signal that arrives meanwhile is held pending
-    (blocked) and delivered then."""
+    SIGINT at start-up). Restored afterwards; a stop signal already pending when they are set
+    to SIG_IGN (which discards it) is raised again then, as ``trainers.common._signals_blocked``
+    does for the collector's own process starts."""
     signals = worker_signals()
     main = threading.current_thread() is threading.main_thread()
     threads = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = CHILD_THREADS
     old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, signals) if main else None
+    pending = signal.sigpending() & set(signals) if main else set()
     handlers = {s: signal.signal(s, signal.SIG_IGN) for s in signals} if main else {}
     try:
         yield
     finally:
         for signum, handler in handlers.items():
             signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+        for signum in pending:
+            signal.pthread_kill(threading.get_ident(), signum)  # pending again, still blocked
         if old_mask is not None:
             signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
         if threads is None:

@@ -166,8 +166,9 @@ def test_joblib_multirun_runs_jobs_in_parallel_processes(tmp_path):
 @pytest.mark.slow
 def test_joblib_jobs_start_collector_worker_processes(tmp_path):
     """A joblib job runs in a loky worker, whose global start method is loky's; the jobs'
-    collectors (2 worker processes each, PPO's default) start them with spawn all the same (loky's
-    pickler cannot send their shared-memory policy: every such job failed before)."""
+    collectors (2 worker processes each, PPO's default) start them as forks of the workers'
+    server all the same (loky's pickler cannot send their shared-memory policy: every such job
+    failed before)."""
     need("joblib")
     sweep = tmp_path / "sweep"
     result = run_cli(

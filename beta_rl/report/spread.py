@@ -25,8 +25,8 @@ from beta_rl.report.tables import markdown
 def _curves(table: pd.DataFrame) -> dict[tuple, pd.Series]:
     """``(env, dist, seed) → value by frames`` for every run of the table."""
     out = {}
-    for r in runs_of(table):
-        rows = table[table.run == r.run]
+    for _, rows in table.groupby("run", sort=False):
+        r = rows.iloc[0]
         out[(r.env, r.dist, int(r.seed))] = pd.Series(rows.value.to_numpy(), rows.frames.to_numpy())
     return out
 
