@@ -199,7 +199,35 @@ def test_the_fall_back_share_and_which_distribution_falls_back_less():
     table = report_table([beta, gauss])
     assert "| 0.00 (0/4) |" in table and "| 0.38 (3/4) |" in table
     row = next(line for line in table.splitlines() if line.startswith("| p | — |"))
-    assert row.split(" | ")[-1].startswith(f"{point:.2f} [")  # the pairs table's last column
+    assert row.split(" | ")[-2].startswith(f"{point:.2f} [")  # the column before the verdict
+
+
+def test_each_pair_gets_the_one_rules_verdict():
+    """The pairs table's verdict is the claims' rule: Beta better when it ends higher on every
+    run, the Gaussian better the other way round, undecided on equal runs or when the two
+    metrics disagree (Beta ends higher, the Gaussian reaches the threshold sooner), and no
+    verdict below 4 runs a group."""
+    frames = np.arange(4) * 100.0
+    early = np.array([0, 2, 2, 2.0])  # reaches 1.5 at 100 frames, ends at 2
+
+    def group(dist, *curves):
+        rows = _curves(*((f"dist={dist}", s, dist, frames, v) for s, v in enumerate(curves)))
+        return summarize(rows, threshold=1.5, reps=REPS)
+
+    def verdict_of(a, b):
+        row = next(r for r in report_table([a, b]).splitlines() if r.startswith("| p | — |"))
+        return row.split(" | ")[-1].strip(" |*")
+
+    high = [early + 1 + 0.1 * i for i in range(5)]
+    low = [early + 0.01 * i for i in range(5)]
+    assert verdict_of(group("beta", *high), group("gaussian", *low)) == "Beta better"
+    assert verdict_of(group("beta", *low), group("gaussian", *high)) == "Gaussian better"
+    assert verdict_of(group("beta", *low), group("gaussian", *low)) == "undecided"
+    slow_but_higher = [np.array([0, 0, 1, 8.0]) + 0.1 * i for i in range(5)]  # 300; 3
+    fast_but_lower = [early + 0.01 * i for i in range(5)]
+    mixed = verdict_of(group("beta", *slow_but_higher), group("gaussian", *fast_but_lower))
+    assert mixed == "undecided (mixed)"
+    assert verdict_of(group("beta", *high[:3]), group("gaussian", *low)).startswith("no verdict")
 
 
 def test_the_curves_csv_gives_the_same_table_as_its_sweep(tmp_path):

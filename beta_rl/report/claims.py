@@ -25,36 +25,24 @@ from pathlib import Path
 import pandas as pd
 
 from beta_rl.report.runs import csv_table, labelled, presets, runs_of, settings
-from beta_rl.report.stats import MIN_RUNS_IQM, REPS, final_poi, frames_ratio, per_run
+from beta_rl.report.stats import (
+    MIN_RUNS_IQM,
+    MIXED,
+    NOT_SUPPORTED,
+    REPS,
+    REVERSED,
+    SUPPORTED,
+    final_poi,
+    frames_ratio,
+    per_run,
+    verdict,
+)
 from beta_rl.report.tables import markdown
 
-SUPPORTED, REVERSED, NOT_SUPPORTED, MIXED = "supported", "reversed", "not supported", "mixed"
 #: Where the committed curves are, relative to the repository root.
 RESULTS = Path("docs") / "results"
 #: The README's copy of claims.md lies between these lines.
 BEGIN, END = "<!-- claims.md: begin -->", "<!-- claims.md: end -->"
-
-
-def side(low: float, high: float, none: float) -> int:
-    """+1 when the interval ``[low, high]`` lies below ``none``, -1 when above, 0 when it holds
-    ``none`` (no difference shown)."""
-    return 1 if high < none else -1 if low > none else 0
-
-
-def verdict(poi: tuple[float, float], ratio: tuple[float, float] | None) -> str:
-    """The rule: A against B from the 95% intervals of P(A > B) of the final return and of the
-    frames to the threshold A / B (None: no threshold, the final return alone).
-
-    Returns:
-        ``supported`` (better on one metric, worse on neither), ``reversed`` (worse on one,
-        better on neither), ``mixed`` (better on one, worse on the other) or ``not supported``
-        (no difference on either).
-    """
-    # A better: P's interval above 0.5, the frames ratio's below 1.
-    sides = {-side(*poi, 0.5), side(*ratio, 1.0) if ratio is not None else 0}
-    if 1 in sides:
-        return MIXED if -1 in sides else SUPPORTED
-    return REVERSED if -1 in sides else NOT_SUPPORTED
 
 
 def as_stated(found: str, thesis: str) -> str:

@@ -267,6 +267,33 @@ def steadier(a: Group, b: Group, reps: int = REPS) -> tuple | None:
     return _two_groups(fa, fb, _poi, reps, min(len(fa), len(fb)) >= MIN_RUNS_IQM)
 
 
+#: The verdicts of the one rule (:func:`verdict`; the claims, `beta-rl-report claims`, and
+#: each Beta-against-Gaussian pair of the report).
+SUPPORTED, REVERSED, NOT_SUPPORTED, MIXED = "supported", "reversed", "not supported", "mixed"
+
+
+def side(low: float, high: float, none: float) -> int:
+    """+1 when the interval ``[low, high]`` lies below ``none``, -1 when above, 0 when it holds
+    ``none`` (no difference shown)."""
+    return 1 if high < none else -1 if low > none else 0
+
+
+def verdict(poi: tuple[float, float], ratio: tuple[float, float] | None) -> str:
+    """The rule: A against B from the 95% intervals of P(A > B) of the final return and of the
+    frames to the threshold A / B (None: no threshold, the final return alone).
+
+    Returns:
+        ``supported`` (better on one metric, worse on neither), ``reversed`` (worse on one,
+        better on neither), ``mixed`` (better on one, worse on the other) or ``not supported``
+        (no difference on either).
+    """
+    # A better: P's interval above 0.5, the frames ratio's below 1.
+    sides = {-side(*poi, 0.5), side(*ratio, 1.0) if ratio is not None else 0}
+    if 1 in sides:
+        return MIXED if -1 in sides else SUPPORTED
+    return REVERSED if -1 in sides else NOT_SUPPORTED
+
+
 def compare(a: Group, b: Group, reps: int = REPS) -> dict:
     """Group ``a`` against group ``b`` (Beta against a Gaussian, or one replay ratio against
     another): ``poi`` (:func:`final_poi`), ``diff`` (A − B of the groups' IQM, or mean),

@@ -8,7 +8,17 @@ from collections.abc import Sequence
 import numpy as np
 
 from beta_rl.report.runs import LAST
-from beta_rl.report.stats import MIN_RUNS_IQM, REPS, Group, aggregate_over_tasks, compare
+from beta_rl.report.stats import (
+    MIN_RUNS_IQM,
+    MIXED,
+    REPS,
+    REVERSED,
+    SUPPORTED,
+    Group,
+    aggregate_over_tasks,
+    compare,
+    verdict,
+)
 
 #: Tianshou's TRPO benchmark on the same three tasks (1M environment steps, 10 seeds):
 #: the max over evaluations of the mean curve within the budget, ± 1 std over seeds. Source: the
@@ -165,6 +175,21 @@ def _pair_cell(p: tuple | None, note: str) -> str:
     return ci(p, "{:.2f}") if p[1] is not None else f"{p[0]:.2f} ({note})"
 
 
+def pair_verdict(c: dict, a_name: str = "Beta", b_name: str = "Gaussian") -> str:
+    """The one rule (:func:`~beta_rl.report.stats.verdict`, as the claims are judged) on a
+    :func:`~beta_rl.report.stats.compare` result: ``A better`` (P(A > B) of the final return
+    above 0.5 or the frames ratio A / B to the threshold below 1, and worse on neither), ``B
+    better`` likewise, else ``undecided``; ``undecided (mixed)`` when the two metrics disagree,
+    ``no verdict`` without an interval (fewer than :data:`MIN_RUNS_IQM` runs)."""
+    poi, ratio = c["poi"], c["ratio"]
+    if poi is None or poi[1] is None:
+        return f"no verdict (fewer than {MIN_RUNS_IQM} runs)"
+    found = verdict(poi[1:], ratio[1:] if ratio is not None and ratio[1] is not None else None)
+    return {SUPPORTED: f"{a_name} better", REVERSED: f"{b_name} better"}.get(
+        found, "undecided (mixed)" if found == MIXED else "undecided"
+    )
+
+
 def _pair_rows(all_pairs, versus: str, reps: int, any_threshold: bool) -> list[list[str]]:
     rows, by_rest = [], defaultdict(list)
     for a, b, rest in all_pairs:
@@ -183,14 +208,15 @@ def _pair_rows(all_pairs, versus: str, reps: int, any_threshold: bool) -> list[l
         if any_threshold:
             few = f"fewer than {MIN_RUNS_IQM} runs reach it: no interval"
             row.append(_pair_cell(c["steady"], few))
-        rows.append(row)
+        names = ("Beta", "Gaussian") if versus == "dist" else ("A", "B")
+        rows.append([*row, f"**{pair_verdict(c, *names)}**"])
     for (rest, _), tasks in by_rest.items() if versus == "dist" else ():
         agg = aggregate_over_tasks(tasks, reps)
         if agg is not None:
             row = [f"all {len(tasks)}", rest, ci(agg["poi"], "{:.2f}"),
                    f"normalized IQM: Beta {ci(agg['a'], '{:.2f}')}, "
                    f"Gaussian {ci(agg['b'], '{:.2f}')}", "—"]  # fmt: skip
-            rows.append(row + ["—"] * any_threshold)
+            rows.append(row + ["—"] * any_threshold + ["—"])
     return rows
 
 
@@ -227,6 +253,7 @@ def report_table(
             f"frames to the threshold: {a_name} / {b_name} [95% CI]",
         ]
         cols += [f"P({a_name} falls back less) [95% CI]"] * any_threshold
+        cols.append("verdict (the one rule)")
         lines += ["", *markdown(cols, _pair_rows(all_pairs, versus, reps, any_threshold))]
     return "\n".join(lines + _caption(reps, panel, versus, a_name, bool(all_pairs), any_iqm,
                                       any_threshold, published, budget_given)) + "\n"  # fmt: skip
@@ -260,6 +287,15 @@ def _caption(reps, panel, versus, a_name, any_pairs, any_iqm, any_threshold, pub
             "(runs that never reach it have none); its mean over the runs that reach it. "
             f"P({a_name} falls back less): rliable's probability of improvement of the shares "
             "(lower is better; ties count half), over the runs that reach the threshold."
+        )
+    if any_pairs:
+        b_name = "Gaussian" if versus == "dist" else "B"
+        caption.append(
+            f"Verdict: the rule the thesis' claims are judged by (`beta-rl-report claims`): "
+            f"{a_name} is better when the interval of P({a_name} > {b_name}) lies above 0.5 or "
+            f"that of the frames ratio {a_name} / {b_name} below 1, and neither lies on the "
+            f"other side; {b_name} is better likewise; otherwise undecided (mixed: the two "
+            "disagree). The max of the mean curve decides nothing."
         )
     if any_pairs and versus == "dist":
         caption.append(
