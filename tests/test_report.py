@@ -377,10 +377,12 @@ def test_the_committed_acer_reruns_give_their_table(tmp_path, capsys):
         ("fig4_2_acer", "env", "dist"),
         ("fig4_3", "replay_ratio", "dist"),
         ("fig4_3", "dist", "replay_ratio"),
+        ("mujoco_ppo", "env", "dist"),
     ],
 )
 def test_the_committed_tables_are_what_their_curves_give(name, panel, versus):
-    """docs/results/<preset>.md holds the report's tables of its curves, number for number."""
+    """docs/results/<preset>.md holds the report's tables of its curves, number for number;
+    the README holds mujoco_ppo's Beta-against-Gaussian table."""
     results = Path(__file__).parents[1] / "docs" / "results"
     curves = labelled(csv_table(results / f"{name}_curves.csv"), panel)
     groups = dict(iter(curves.groupby(["panel", "label"])))
@@ -388,6 +390,34 @@ def test_the_committed_tables_are_what_their_curves_give(name, panel, versus):
     blocks = table.split("\n\n")[:2]  # the groups' table and the pairs' (not the caption)
     for block in blocks if versus == "dist" else blocks[1:]:  # C8's page: its pairs only
         assert block in (results / f"{name}.md").read_text()
+    if name == "mujoco_ppo":
+        readme = (Path(__file__).parents[1] / "README.md").read_text()
+        begin, end = (
+            readme.index("<!-- mujoco_ppo: begin -->"),
+            readme.index("<!-- mujoco_ppo: end -->"),
+        )
+        assert blocks[1] in readme[begin:end]
+
+
+def test_the_mujoco_benchmarks_curves_hold_whole_tasks():
+    """docs/results/mujoco_ppo_curves.csv: each task it has, whole (issue 33: seeds 0-4 of both
+    distributions, each run to 1M frames with an evaluation every 20,480 frames or so), and only
+    the preset's runs; its page names those tasks."""
+    results = Path(__file__).parents[1] / "docs" / "results"
+    table = pd.read_csv(results / "mujoco_ppo_curves.csv")
+    tasks = {"hopper", "walker2d", "halfcheetah", "ant", "humanoid", "inverted_double_pendulum",
+             "inverted_pendulum", "swimmer", "reacher"}  # fmt: skip
+    assert set(table.env) <= tasks and (table.algo == "ppo").all()
+    assert table.overrides.str.contains("+experiment=mujoco_ppo", regex=False).all()
+    for env, runs in table.groupby("env"):
+        seeds = runs.groupby(runs.dist.str.split("[").str[0]).seed.unique()
+        assert sorted(seeds.index) == ["beta", "gaussian"], env  # gaussian[clip=env;...]
+        assert all(sorted(s) == [0, 1, 2, 3, 4] for s in seeds), env
+        per_run = runs.groupby(["dist", "seed"]).frames
+        assert (per_run.max() >= 1_000_000).all() and (per_run.size() >= 50).all(), env
+    page = (results / "mujoco_ppo.md").read_text()
+    assert f"{table.env.nunique()} of 9 tasks" in page.splitlines()[0]
+    assert all(f"| {env} | dist=beta |" in page for env in set(table.env))
 
 
 def test_trpo_rows_carry_tianshous_published_figure(tmp_path, capsys):
