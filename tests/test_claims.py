@@ -172,13 +172,22 @@ INTERVAL = rf"{INTERVAL} \[{INTERVAL}, {INTERVAL}\]"
 
 
 def test_every_interval_in_the_readme_and_the_results_pages_is_a_generated_one():
-    """Each ``x [lo, hi]`` of the README is claims.md's, and each of the results pages' prose is
+    """Each ``x [lo, hi]`` of the README is claims.md's (the MuJoCo benchmark's table:
+    docs/results/mujoco_ppo.md's), and each of the results pages' prose is
     in claims.md or in a docs/results table (those tables are regenerated from their curves by
     test_report.py's slow test)."""
     tables = "".join(p.read_text() for p in (ROOT / "docs" / "results").glob("*.md"))
     generated = set(re.findall(INTERVAL, tables))
     claims = set(re.findall(INTERVAL, (ROOT / "docs" / "results" / "claims.md").read_text()))
-    assert set(re.findall(INTERVAL, (ROOT / "README.md").read_text())) <= claims
+    readme = (ROOT / "README.md").read_text()
+    begin, end = (
+        readme.index("<!-- mujoco_ppo: begin -->"),
+        readme.index("<!-- mujoco_ppo: end -->"),
+    )
+    assert set(re.findall(INTERVAL, readme[:begin] + readme[end:])) <= claims
+    # The MuJoCo benchmark's table: mujoco_ppo.md's (the slow test compares the two blocks).
+    benchmark = (ROOT / "docs" / "results" / "mujoco_ppo.md").read_text()
+    assert set(re.findall(INTERVAL, readme[begin:end])) <= set(re.findall(INTERVAL, benchmark))
     pages = "".join(p.read_text() for p in (ROOT / "docs" / "results-pages").glob("*.md"))
     found = set(re.findall(INTERVAL, pages))
     assert found - NOT_TABULATED <= generated
